@@ -1,0 +1,3 @@
+from ewbd.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,111 @@
+"""The ``ewbd`` command line. Every EwbdError becomes one line on stderr and its exit status."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from ewbd.errors import EwbdError
+
+RUN_COMMANDS = ("run",)
+
+
+def _config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key, e.g. plant.mu=0.4 (repeatable)")
+
+
+def _load(args, extra: list[str] = ()):  # -> (EwbdConfig, dict)
+    from ewbd.config import load_config
+    return load_config(args.config, list(args.overrides) + list(extra))
+
+
+def cmd_design(args) -> int:
+    from ewbd.design import format_sizing, sizing
+    extra = []
+    if args.geometry:
+        extra.append(f"plant.geometry={args.geometry}")
+    if args.mu is not None:
+        extra.append(f"plant.mu={args.mu!r}")
+    if args.alpha is not None:
+        extra.append(f"plant.alpha_deg={args.alpha!r}")
+    if args.braking_force is not None:
+        extra.append(f"design.braking_force_n={args.braking_force!r}")
+    config, _ = _load(args, extra)
+    s = sizing(config)
+    if args.json:
+        print(json.dumps(s, indent=2))
+    else:
+        print(format_sizing(s))
+    for w in s["warnings"]:
+        print(f"ewbd: warning: {w}", file=sys.stderr)
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from ewbd.engine import simulate
+    from ewbd.metrics import format_table, metrics_of_result
+    from ewbd.profiles import parse_profile
+    extra = [f"loop.rate_hz={args.rate!r}"] if args.rate is not None else []
+    config, _ = _load(args, extra)
+    if args.duration is not None and args.duration < 0:
+        raise _bad(f"--duration {args.duration:g}: must be >= 0 s")
+    profile = parse_profile(args.profile)
+    result = simulate(config, profile, args.duration)
+    steps = metrics_of_result(result)
+    if args.json:
+        print(json.dumps({"profile": profile.name, "rate_hz": config.loop.rate_hz,
+                          "duration_s": float(result.t_s[-1]), "steps": [s.as_dict() for s in steps]}, indent=2))
+    else:
+        print(f"profile {profile.name}, {config.loop.rate_hz:g} Hz, {result.t_s[-1]:.3f} s simulated")
+        print(format_table(steps))
+    return 0
+
+
+def _bad(message: str) -> EwbdError:
+    from ewbd.errors import ConfigError
+    return ConfigError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ewbd", description="Electronic wedge brake rig controller daemon")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("design", help="sizing of the EWB (reference section 4) and the plant's model")
+    _config_args(p)
+    p.add_argument("--geometry", choices=("optimized", "normal"))
+    p.add_argument("--mu", type=float)
+    p.add_argument("--alpha", type=float, metavar="DEG")
+    p.add_argument("--braking-force", type=float, metavar="N")
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.set_defaults(func=cmd_design)
+
+    p = sub.add_parser("simulate", help="closed loop on the model, simulated clock, no I/O: step metrics")
+    _config_args(p)
+    p.add_argument("--profile", default="programme", metavar="SPEC",
+                   help="step:FORCE_N[@T_S] | programme | FILE.yaml (default: programme)")
+    p.add_argument("--rate", type=float, metavar="HZ")
+    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    known = set(parser._subparsers._group_actions[0].choices)  # noqa: SLF001
+    if not argv or (argv[0] not in known and argv[0] not in ("-h", "--help")):
+        argv = ["run"] + argv  # `ewbd` alone means `ewbd run`
+    args = parser.parse_args(argv)
+    if not hasattr(args, "func"):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except EwbdError as exc:
+        print(f"ewbd: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,162 @@
+"""The configuration schema (one place) and its loading: defaults file, user file, --set.
+
+The values of the reference build live in ``ewbd/defaults/ewbd.yaml``; a user file is
+merged over it key by key, then ``--set`` overrides. Everything is validated at once:
+unknown keys, wrong types and out-of-range values raise ``ConfigError`` naming the key.
+"""
+from __future__ import annotations
+
+import copy
+import re
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from ewbd.controller import ControllerParams
+from ewbd.errors import ConfigError, SelfLockingError
+from sim_backend.params import PlantParams, SelfLockingDesign, SensorParams
+
+DEFAULTS_FILE = Path(__file__).with_name("defaults") / "ewbd.yaml"
+_STRICT = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class LoopParams(BaseModel):
+    model_config = _STRICT
+    rate_hz: float = Field(gt=0, le=20000)
+
+
+class DesignParams(BaseModel):
+    model_config = _STRICT
+    braking_force_n: float = Field(gt=0)
+    sizing_efficiency: float = Field(gt=0, le=1)
+    sizing_gear_ratio: float = Field(gt=0)
+    travel_m: float = Field(gt=0)
+    apply_time_s: float = Field(gt=0)
+
+
+class EwbdConfig(BaseModel):
+    model_config = _STRICT
+    plant: PlantParams
+    sensors: SensorParams
+    controller: ControllerParams
+    loop: LoopParams
+    design: DesignParams
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.loop.rate_hz
+
+
+class _Loader(yaml.SafeLoader):
+    """YAML 1.1 reads 1e-4 (no dot) as a string; accept it as the float it is."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                |\.[0-9_]+(?:[eE][-+][0-9]+)?
+                |[-+]?\.(?:inf|Inf|INF)
+                |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."))
+
+
+def parse_yaml(text: str, source: str) -> Any:
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark else ""
+        raise ConfigError(f"{source}:{where} not valid YAML ({getattr(exc, 'problem', exc)})") from None
+
+
+def default_config_text() -> str:
+    return DEFAULTS_FILE.read_text()
+
+
+def read_config_file(path: str | Path) -> str:
+    try:
+        return Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config file {path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+
+
+def _merge(base: dict, over: dict, prefix: str = "") -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v, f"{prefix}{k}.")
+        else:
+            out[k] = v
+    return out
+
+
+def _apply_set(data: dict, assignment: str) -> None:
+    key, sep, raw = assignment.partition("=")
+    if not sep or not key:
+        raise ConfigError(f"--set {assignment!r}: expected KEY=VALUE, e.g. plant.mu=0.4")
+    parts = key.split(".")
+    node = data
+    for i, part in enumerate(parts[:-1]):
+        nxt = node.get(part) if isinstance(node, dict) else None
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"config key '{key}': unknown key '{'.'.join(parts[:i + 1])}'")
+        node = nxt
+    if parts[-1] not in node:
+        raise ConfigError(f"config key '{key}': unknown key (allowed under "
+                          f"'{'.'.join(parts[:-1]) or '(top)'}': {', '.join(sorted(node))})")
+    node[parts[-1]] = parse_yaml(raw, f"--set {key}") if raw.strip() else raw
+
+
+def _describe(err: dict, data: dict) -> str:
+    loc = ".".join(str(p) for p in err["loc"])
+    kind, msg = err["type"], err["msg"]
+    if kind == "extra_forbidden":
+        section = err["loc"][:-1]
+        model = EwbdConfig
+        for name in section:
+            field = model.model_fields.get(name) if isinstance(name, str) else None
+            model = field.annotation if field is not None else None
+            if model is None or not hasattr(model, "model_fields"):
+                break
+        allowed = ", ".join(model.model_fields) if model is not None and hasattr(model, "model_fields") else ""
+        return f"config key '{loc}': unknown key" + (f" (allowed: {allowed})" if allowed else "")
+    if kind == "missing":
+        return f"config key '{loc}': missing"
+    value = err.get("input")
+    msg = re.sub(r"^Value error, ", "", msg)
+    if err["loc"] and kind.startswith("value_error"):
+        return f"config section '{loc}': {msg}"
+    return f"config key '{loc}': {msg} (got {value!r})"
+
+
+def build_config(data: Any, source: str = "config") -> EwbdConfig:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping of sections (plant, controller, loop, ...)")
+    try:
+        return EwbdConfig.model_validate(data)
+    except SelfLockingDesign as exc:
+        raise SelfLockingError(f"plant: {exc}") from None
+    except ValidationError as exc:
+        for err in exc.errors():
+            ctx = err.get("ctx", {}).get("error")
+            if isinstance(ctx, SelfLockingDesign):
+                raise SelfLockingError(f"plant: {ctx}") from None
+        raise ConfigError(_describe(exc.errors()[0], data)) from None
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> tuple[EwbdConfig, dict]:
+    """Effective config and the merged plain dict (for logging it verbatim)."""
+    data = parse_yaml(default_config_text(), "defaults")
+    if path is not None:
+        user = parse_yaml(read_config_file(path), str(path))
+        if user is None:
+            user = {}
+        if not isinstance(user, dict):
+            raise ConfigError(f"config file {path}: expected a mapping of sections (plant, controller, loop, ...)")
+        data = _merge(data, user)
+    for assignment in overrides:
+        _apply_set(data, assignment)
+    return build_config(data, str(path or "defaults")), data

@@ -1,0 +1,153 @@
+"""Discrete parallel PID with a first-order filtered derivative.
+
+    u = Kp (b r - y) + Ki ∫e + Kd s/(Tf s + 1) (c r - y),  e = r - y,  then limits
+
+The integral and the derivative filter are each discretized by a selectable method
+(forward Euler, backward Euler, Tustin), as first-order sections in z^-1:
+
+    I(z) = (bi0 + bi1 z^-1) / (1 - z^-1)
+    D(z) = (bd0 + bd1 z^-1) / (1 + ad1 z^-1)
+
+so that each equals python-control's ``sample_system`` of ``Ki/s`` and of
+``Kd s/(Tf s + 1)`` by the same method. From rest the previous error is zero, so a
+reference step gives the derivative kick a continuous controller gives.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Method = Literal["forward_euler", "backward_euler", "tustin"]
+
+
+class ControllerParams(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+    kp: float = Field(description="V/N")
+    ki: float = Field(description="V/(N s)")
+    kd: float = Field(description="V s/N")
+    tf: float = Field(ge=0, description="derivative filter time constant, s")
+    integral_method: Method
+    derivative_method: Method
+    output_min_v: float
+    output_max_v: float
+    anti_windup: Literal["none", "clamping", "back_calculation"]
+    tracking_time_s: float | None = Field(default=None, gt=0,
+                                          description="back-calculation Tt; default sqrt(Ti*Td)")
+    derivative_on: Literal["error", "measurement"]
+    setpoint_weight: float = Field(ge=0, description="b: weight of the setpoint in the P term")
+
+    @model_validator(mode="after")
+    def _check(self) -> "ControllerParams":
+        if self.output_min_v >= self.output_max_v:
+            raise ValueError("output_min_v must be below output_max_v")
+        if self.derivative_method == "forward_euler" and self.tf <= 0:
+            raise ValueError("tf must be > 0 with derivative_method forward_euler")
+        return self
+
+    def tracking_time(self) -> float:
+        if self.tracking_time_s is not None:
+            return self.tracking_time_s
+        if self.kp > 0 and self.ki > 0 and self.kd > 0:
+            return ((self.kp / self.ki) * (self.kd / self.kp)) ** 0.5  # Astrom & Hagglund's sqrt(Ti Td)
+        return 0.1
+
+
+def integral_coefficients(ki: float, dt_s: float, method: Method) -> tuple[float, float]:
+    """(bi0, bi1) of I(z) = (bi0 + bi1 z^-1)/(1 - z^-1) for Ki/s."""
+    h = ki * dt_s
+    if method == "forward_euler":
+        return 0.0, h
+    if method == "backward_euler":
+        return h, 0.0
+    return h / 2.0, h / 2.0
+
+
+def derivative_coefficients(kd: float, tf: float, dt_s: float, method: Method) -> tuple[float, float, float]:
+    """(bd0, bd1, ad1) of D(z) = (bd0 + bd1 z^-1)/(1 + ad1 z^-1) for Kd s/(Tf s + 1)."""
+    if method == "forward_euler":  # s -> (z-1)/T; stable only for T < 2 Tf
+        b0, a1 = kd / tf, (dt_s - tf) / tf
+    elif method == "backward_euler":  # s -> (z-1)/(T z)
+        b0, a1 = kd / (tf + dt_s), -tf / (tf + dt_s)
+    else:  # s -> 2/T (z-1)/(z+1)
+        b0, a1 = 2.0 * kd / (2.0 * tf + dt_s), (dt_s - 2.0 * tf) / (2.0 * tf + dt_s)
+    return b0, -b0, a1
+
+
+class PID:
+    """One controller instance; ``update`` is called once per period.
+
+    After ``update`` the terms of that period are in ``p_term_v``, ``i_term_v``,
+    ``d_term_v``, the limited output in ``voltage_cmd_v`` and ``saturated`` tells
+    whether the limit was active (attributes rather than a result object: the
+    loop reads them for logging at no allocation cost).
+    """
+
+    def __init__(self, params: ControllerParams, dt_s: float):
+        if not dt_s > 0:
+            raise ValueError(f"controller period must be > 0, got {dt_s!r}")
+        self.params = params
+        self.dt_s = dt_s
+        self.bi0, self.bi1 = integral_coefficients(params.ki, dt_s, params.integral_method)
+        self.bd0, self.bd1, self.ad1 = derivative_coefficients(params.kd, params.tf, dt_s, params.derivative_method)
+        self._kp = params.kp
+        self._b = params.setpoint_weight
+        self._c = 1.0 if params.derivative_on == "error" else 0.0
+        self._umin, self._umax = params.output_min_v, params.output_max_v
+        self._aw = params.anti_windup
+        self._kt = dt_s / params.tracking_time() if self._aw == "back_calculation" else 0.0
+        self.reset()
+
+    def coefficients(self) -> dict[str, float]:
+        return {"kp": self._kp, "bi0": self.bi0, "bi1": self.bi1, "bd0": self.bd0, "bd1": self.bd1,
+                "ad1": self.ad1, "dt_s": self.dt_s, "setpoint_weight": self._b, "derivative_weight": self._c}
+
+    def reset(self) -> None:
+        """From rest: all memories zero (so a reference step gives the derivative kick)."""
+        self._e_prev = 0.0
+        self._dx_prev = 0.0
+        self.p_term_v = self.i_term_v = self.d_term_v = 0.0
+        self.voltage_cmd_v = 0.0
+        self.saturated = False
+
+    def initialize(self, setpoint_n: float, measurement_n: float, output_v: float) -> None:
+        """Bumpless start at an existing output: no kick, and the next output continues ``output_v``."""
+        e = setpoint_n - measurement_n
+        self._e_prev = e
+        self._dx_prev = self._c * setpoint_n - measurement_n
+        self.d_term_v = 0.0
+        self.p_term_v = self._kp * (self._b * setpoint_n - measurement_n)
+        # the next update adds bi0*e + bi1*e_prev to the integral: pre-subtract so u stays put
+        self.i_term_v = output_v - self.p_term_v - (self.bi0 + self.bi1) * e
+        self.voltage_cmd_v = output_v
+        self.saturated = False
+
+    def update(self, setpoint_n: float, measurement_n: float) -> float:
+        e = setpoint_n - measurement_n
+        p = self._kp * (self._b * setpoint_n - measurement_n)
+        i_prev = self.i_term_v
+        i = i_prev + self.bi0 * e + self.bi1 * self._e_prev
+        dx = self._c * setpoint_n - measurement_n
+        d = self.bd0 * dx + self.bd1 * self._dx_prev - self.ad1 * self.d_term_v
+        u = p + i + d
+        if u > self._umax:
+            u_sat = self._umax
+        elif u < self._umin:
+            u_sat = self._umin
+        else:
+            u_sat = u
+        sat = u_sat != u
+        self.p_term_v, self.i_term_v, self.d_term_v = p, i, d
+        if sat and self._aw != "none":
+            if self._aw == "clamping":
+                # conditional integration: hold the integral when it pushes further into the limit
+                if (u > u_sat and i > i_prev) or (u < u_sat and i < i_prev):
+                    self.i_term_v = i_prev
+            else:
+                self.i_term_v = i + self._kt * (u_sat - u)
+        self._e_prev = e
+        self._dx_prev = dx
+        self.voltage_cmd_v = u_sat
+        self.saturated = sat
+        return u_sat

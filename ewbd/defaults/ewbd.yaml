@@ -1,0 +1,58 @@
+# ewbd configuration: the reference build (../shared/reference-design.md).
+# Every key is listed here; a config file given with --config overrides any subset,
+# and --set KEY=VALUE overrides single keys (dotted, e.g. --set plant.mu=0.4).
+plant:
+  geometry: optimized            # optimized (beta = alpha) | normal (beta = 0)
+  mu: 0.35                       # pad friction coefficient (FF pads: 0.35 .. 0.45)
+  alpha_deg: 24.5                # wedge angle
+  motor_resistance_ohm: 0.4781   # R_m
+  motor_inductance_h: 0.0230     # L_m
+  motor_back_emf_v_s_per_rad: 0.0158       # K_e
+  motor_torque_constant_nm_per_a: 0.0156   # K_t
+  motor_inertia_kg_m2: 7.094e-5  # J_m (misprint 2 corrected)
+  motor_friction_nm_s_per_rad: 1.9175e-5   # D_m
+  gear_ratio: 24.0               # 24:1 reduction, N_a = 1/24
+  lead_m: 0.003                  # L_a
+  screw_stiffness_n_per_m: 750.0e6         # K_a
+  screw_damping_n_s_per_m: 9.3279e-5       # D_a
+  screw_efficiency: 0.63         # eta
+  wedge_mass_kg: 0.3             # M_w
+  caliper_stiffness_n_per_m: 44.8385e6     # K_cal
+  brake_factor_warn_above: 20.0  # warn near self-locking (C* is 173 at mu 0.45)
+  air_gap_enabled: false         # extension: 0.5 mm gap before pad contact, lift-off on release
+  air_gap_m: 0.0005
+  mu_table: null                 # extension: [[t_s, mu], ...] friction over time, replaces mu
+
+sensors:
+  encoder_counts_per_rev: 4096
+  load_cell_gain: 1.0
+  load_cell_offset_n: 0.0
+  load_cell_noise_std_n: 0.0
+  current_gain: 1.0
+  current_offset_a: 0.0
+  current_noise_std_a: 0.0
+  noise_seed: 1
+
+controller:
+  kp: 2.89e-4                    # V/N
+  ki: 6.06e-4                    # V/(N s)
+  kd: 2.97e-5                    # V s/N
+  tf: 0.0325                     # s
+  integral_method: tustin        # forward_euler | backward_euler | tustin
+  derivative_method: tustin
+  output_min_v: -12.0
+  output_max_v: 12.0
+  anti_windup: none              # none (the reference) | clamping | back_calculation
+  tracking_time_s: null          # back-calculation Tt; null: sqrt(Ti*Td)
+  derivative_on: error           # error (the reference) | measurement
+  setpoint_weight: 1.0           # b in Kp*(b*r - y)
+
+loop:
+  rate_hz: 1000.0
+
+design:                          # the sizing step of reference section 4
+  braking_force_n: 7152.0
+  sizing_efficiency: 0.65        # as published for the torque step
+  sizing_gear_ratio: 1.0         # N_a = 1 as published: torque at the screw
+  travel_m: 0.001                # G_w: gap plus clamping travel, normal to the disc
+  apply_time_s: 0.2              # tau

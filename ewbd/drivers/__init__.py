@@ -1,0 +1,5 @@
+"""Motor-driver backends behind one narrow interface, chosen by name."""
+from ewbd.drivers.base import BACKENDS, DriverState, MotorDriver, TelemetrySample
+from ewbd.drivers import model  # noqa: F401  (registers "sim")
+
+__all__ = ["BACKENDS", "DriverState", "MotorDriver", "TelemetrySample"]

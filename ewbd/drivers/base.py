@@ -1,0 +1,89 @@
+"""The motor-driver abstraction: the narrow seam every backend implements.
+
+Modelled on python-can's BusABC: a backend is a class behind this interface, chosen by
+name from ``BACKENDS``. The loop calls, each period, ``read(now)`` -> control ->
+``command_voltage(v)`` (ros2_control's read -> update -> write).
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from enum import IntEnum
+from typing import ClassVar
+
+
+class DriverState(IntEnum):
+    """The driver's own state, as it reports it."""
+
+    DISARMED = 0
+    ARMED = 1
+    FAULT = 2
+
+
+class TelemetrySample:
+    """One telemetry sample. ``time_s`` is the sample's own timestamp on the backend's
+    clock (simulated time on the model; the kernel receive time on CAN)."""
+
+    __slots__ = ("time_s", "current_a", "encoder_counts", "encoder_angle_rad", "force_n",
+                 "driver_state", "fault_bits", "output_enabled")
+
+    def __init__(self, time_s: float, current_a: float, encoder_counts: int, encoder_angle_rad: float,
+                 force_n: float, driver_state: DriverState, fault_bits: int, output_enabled: bool):
+        self.time_s = time_s
+        self.current_a = current_a
+        self.encoder_counts = encoder_counts
+        self.encoder_angle_rad = encoder_angle_rad
+        self.force_n = force_n
+        self.driver_state = driver_state
+        self.fault_bits = fault_bits
+        self.output_enabled = output_enabled
+
+    def __repr__(self) -> str:
+        return ("TelemetrySample(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in self.__slots__) + ")")
+
+
+class MotorDriver(ABC):
+    """A motor driver: open/close, enable/disable the output, command a voltage, read telemetry."""
+
+    name: ClassVar[str]
+    #: whether the backend has a simulated clock (then ``--fast`` is possible)
+    supports_fast: ClassVar[bool] = False
+
+    @abstractmethod
+    def open(self) -> None:
+        """Acquire the backend (bus, plant). Raise an ``EwbdError`` naming what is missing."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the backend. Idempotent."""
+
+    @abstractmethod
+    def enable(self) -> None:
+        """Ask for the output stage on."""
+
+    @abstractmethod
+    def disable(self) -> None:
+        """Output stage off (a disabled output is 0 V at the motor terminals)."""
+
+    @abstractmethod
+    def command_voltage(self, voltage_v: float) -> None:
+        """The write phase: the motor voltage to apply until the next command."""
+
+    @abstractmethod
+    def read(self, now_s: float) -> TelemetrySample | None:
+        """The read phase: the newest telemetry as of ``now_s`` (loop clock), or None if none yet."""
+
+    @abstractmethod
+    def sample_age_s(self, now_s: float) -> float:
+        """Health: age of the newest sample on the loop clock (inf before the first)."""
+
+    def plant_state(self) -> tuple[float, ...] | None:
+        """The true plant state, where the backend has one (the model); else None."""
+        return None
+
+
+BACKENDS: dict[str, type[MotorDriver]] = {}
+
+
+def register(cls: type[MotorDriver]) -> type[MotorDriver]:
+    BACKENDS[cls.name] = cls
+    return cls

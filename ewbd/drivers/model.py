@@ -1,0 +1,64 @@
+"""The model-plant backend: the sim_backend plant and sensors, in-process.
+
+The plant advances in whole periods up to the time given to ``read`` with the last
+commanded voltage held (zero-order hold), so a loop that skips periods still sees a
+plant that kept moving under the old command, as a real one would.
+"""
+from __future__ import annotations
+
+from ewbd.drivers.base import DriverState, MotorDriver, TelemetrySample, register
+from sim_backend.plant import Plant
+from sim_backend.sensors import Sensors
+
+
+@register
+class ModelDriver(MotorDriver):
+    name = "sim"
+    supports_fast = True
+
+    def __init__(self, config, **_ignored):
+        self.config = config
+        self.plant = Plant(config.plant, config.dt_s)
+        self.sensors = Sensors(config.sensors)
+        self._dt = config.dt_s
+        self._voltage = 0.0
+        self._enabled = False
+        self._last_sample_time = None
+
+    def open(self) -> None:
+        self.plant.reset()
+        self.sensors.reset()
+        self._voltage = 0.0
+        self._enabled = False
+
+    def close(self) -> None:
+        self._enabled = False
+        self._voltage = 0.0
+
+    def enable(self) -> None:
+        self._enabled = True
+
+    def disable(self) -> None:
+        self._enabled = False
+
+    def command_voltage(self, voltage_v: float) -> None:
+        self._voltage = voltage_v
+
+    def read(self, now_s: float) -> TelemetrySample:
+        plant = self.plant
+        n = int(now_s / self._dt + 0.5) - plant.steps
+        u = self._voltage if self._enabled else 0.0
+        for _ in range(n):
+            plant.step(u)
+        x = plant.x
+        r = self.sensors.read(x[2], x[4], plant.force_n)
+        t = plant.steps * self._dt
+        self._last_sample_time = t
+        return TelemetrySample(t, r[0], r[1], r[2], r[3],
+                               DriverState.ARMED if self._enabled else DriverState.DISARMED, 0, self._enabled)
+
+    def sample_age_s(self, now_s: float) -> float:
+        return float("inf") if self._last_sample_time is None else max(0.0, now_s - self._last_sample_time)
+
+    def plant_state(self) -> tuple[float, ...]:
+        return self.plant.state

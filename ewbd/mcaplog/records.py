@@ -1,0 +1,73 @@
+"""Binary layout of one control-loop tick as handed from the loop to the log writer.
+
+The loop calls :func:`pack_tick` (or ``TICK_STRUCT.pack_into``) with a tuple whose order is
+:data:`TICK_FIELDS`.  The writer process unpacks whole batches at once with
+:data:`TICK_DTYPE` (a numpy structured dtype with exactly the same packed layout).
+"""
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+#: Field order of one tick record (the tuple passed to ``McapLogger.log_tick``).
+TICK_FIELDS: tuple[str, ...] = (
+    "tick",
+    "log_time_ns",
+    "sample_time_ns",
+    "current_a",
+    "encoder_counts",
+    "encoder_angle_rad",
+    "force_n",
+    "setpoint_n",
+    "error_n",
+    "voltage_cmd_v",
+    "p_term_v",
+    "i_term_v",
+    "d_term_v",
+    "saturated",
+    "lateness_us",
+    "compute_us",
+    "overruns",
+    "x_w_m",
+    "v_w_mps",
+    "theta_m_rad",
+    "omega_m_radps",
+    "i_m_a",
+    "clamp_force_n",
+)
+
+INT_FIELDS = frozenset({"tick", "log_time_ns", "sample_time_ns", "encoder_counts", "overruns"})
+BOOL_FIELDS = frozenset({"saturated"})
+FLOAT_FIELDS = tuple(f for f in TICK_FIELDS if f not in INT_FIELDS and f not in BOOL_FIELDS)
+
+
+def _code(name: str) -> str:
+    if name in INT_FIELDS:
+        return "q"
+    if name in BOOL_FIELDS:
+        return "?"
+    return "d"
+
+
+#: struct format: little endian, no padding.
+TICK_FORMAT = "<" + "".join(_code(f) for f in TICK_FIELDS)
+TICK_STRUCT = struct.Struct(TICK_FORMAT)
+TICK_SIZE = TICK_STRUCT.size  # 177 bytes
+
+_NP_CODE = {"q": "<i8", "?": "?", "d": "<f8"}
+#: numpy dtype with the same packed layout as TICK_STRUCT.
+TICK_DTYPE = np.dtype([(f, _NP_CODE[_code(f)]) for f in TICK_FIELDS])
+assert TICK_DTYPE.itemsize == TICK_SIZE
+
+FIELD_INDEX = {f: i for i, f in enumerate(TICK_FIELDS)}
+
+pack_tick = TICK_STRUCT.pack
+pack_tick_into = TICK_STRUCT.pack_into
+unpack_tick = TICK_STRUCT.unpack
+iter_unpack_ticks = TICK_STRUCT.iter_unpack
+
+
+def unpack_batch(data: bytes | memoryview) -> np.ndarray:
+    """View a blob of packed ticks as a structured numpy array (no copy)."""
+    return np.frombuffer(data, dtype=TICK_DTYPE)

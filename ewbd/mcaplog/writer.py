@@ -1,0 +1,322 @@
+"""McapLogger: the control loop's handle on the MCAP writer process.
+
+Threading contract: ``log_tick`` and ``flush_pending`` are called from the control-loop thread
+only; ``log_event``, ``dropped_ticks`` and ``writer_error`` may be called from any thread.
+"""
+from __future__ import annotations
+
+import atexit
+import multiprocessing as mp
+import os
+import struct
+import tempfile
+import threading
+import time
+import weakref
+from dataclasses import dataclass
+from pathlib import Path
+
+from . import _ring
+from .errors import LogPathError
+from .records import TICK_SIZE, TICK_STRUCT
+
+_SLOT_HDR = struct.Struct("<II")
+_U64 = struct.Struct("<Q")
+_U32 = struct.Struct("<I")
+BATCH_MAX_AGE_NS = 50_000_000  # hand a batch over after ~50 ms even if not full
+
+
+@dataclass
+class LoggerStats:
+    ticks_logged: int = 0
+    ticks_dropped: int = 0
+    batches_dropped: int = 0
+    events_logged: int = 0
+    events_dropped: int = 0
+    bytes_written: int = 0
+    writer_error: str | None = None
+    fast_path: bool = False
+
+
+class McapLogger:
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        metadata: dict[str, dict[str, str]],
+        attachments: list[tuple[str, str, bytes]],
+        with_plant: bool,
+        blocking: bool,
+        batch_ticks: int = 100,
+        max_queued_batches: int = 64,
+        flush_interval_s: float = 0.5,
+        chunk_size: int = 1024 * 1024,
+        _test_hooks: dict | None = None,
+        _public_api_only: bool = False,
+    ):
+        if batch_ticks < 1 or max_queued_batches < 1:
+            raise ValueError("batch_ticks and max_queued_batches must be >= 1")
+        if not 0 < flush_interval_s <= 1.0:
+            raise ValueError("flush_interval_s must be in (0, 1]")
+        self.path = Path(path)
+        self.metadata = metadata
+        self.attachments = attachments
+        self.with_plant = with_plant
+        self.blocking = blocking
+        self.batch_ticks = batch_ticks
+        self.n_slots = max_queued_batches
+        self.flush_interval_s = flush_interval_s
+        self.chunk_size = chunk_size
+        self._hooks = dict(_test_hooks or {})
+        self._public_api_only = _public_api_only
+        self.slot_size = max(8 + batch_ticks * TICK_SIZE, 8192)
+        self._buf = bytearray(batch_ticks * TICK_SIZE)
+        self._n = 0
+        self._off = 0
+        self._deadline = 0
+        self._w = 0  # slots written
+        self._lock = threading.Lock()
+        self._started = False
+        self._closed = False
+        self._stats: LoggerStats | None = None
+        self._ticks_dropped = 0
+        self._batches_dropped = 0
+        self._events_dropped = 0
+        self._error: str | None = None
+        self.fast_path = False
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        if self._started:
+            raise RuntimeError("already started")
+        path = self.path
+        try:
+            if path.is_dir():
+                raise IsADirectoryError(21, "is a directory", str(path))
+            existed = path.exists()
+            with open(path, "ab"):
+                pass
+        except OSError as e:
+            raise LogPathError(f"cannot write log file {path}: {e.strerror or e}") from e
+        if not os.access(path, os.W_OK):
+            if not existed:
+                path.unlink(missing_ok=True)
+            raise LogPathError(f"cannot write log file {path}: permission denied")
+        try:
+            self._spawn()
+        except BaseException:
+            if not existed:
+                try:
+                    path.unlink()
+                except OSError:
+                    pass
+            raise
+        self._started = True
+        self._deadline = time.monotonic_ns() + BATCH_MAX_AGE_NS
+        atexit.register(_atexit_hook, weakref.ref(self))
+
+    def _spawn(self) -> None:
+        ctx = mp.get_context("spawn")
+        size = _ring.shm_size(self.n_slots, self.slot_size)
+        shm_dir = "/dev/shm" if os.path.isdir("/dev/shm") else None
+        fd, shm_path = tempfile.mkstemp(prefix="ewbd-mcaplog-", dir=shm_dir)
+        try:
+            os.ftruncate(fd, size)
+            import mmap
+
+            self._mm = mmap.mmap(fd, size)
+        finally:
+            os.close(fd)
+        self._mv = memoryview(self._mm)
+        db_r, db_w = ctx.Pipe(duplex=False)
+        st_r, st_w = ctx.Pipe(duplex=False)
+        cfg = {
+            "path": str(self.path),
+            "shm_path": shm_path,
+            "shm_size": size,
+            "n_slots": self.n_slots,
+            "slot_size": self.slot_size,
+            "metadata": self.metadata,
+            "attachments": self.attachments,
+            "with_plant": self.with_plant,
+            "flush_interval_s": self.flush_interval_s,
+            "chunk_size": self.chunk_size,
+            "test_hooks": self._hooks,
+            "public_api_only": self._public_api_only,
+        }
+        from ._proc import writer_main
+
+        proc = ctx.Process(target=writer_main, args=(cfg, db_r, st_w), name="ewbd-mcap-writer")
+        try:
+            proc.start()
+            db_r.close()
+            st_w.close()
+            if not st_r.poll(30.0):
+                raise LogPathError("MCAP writer process did not start")
+            try:
+                msg = st_r.recv()
+            except EOFError:
+                msg = ("start_failed", f"writer process exited (code {proc.exitcode})")
+            if msg[0] != "ready":
+                proc.join(5)
+                raise LogPathError(f"cannot start MCAP writer for {self.path}: {msg[1]}")
+        except BaseException:
+            db_w.close()
+            if proc.is_alive():
+                proc.kill()
+            proc.join(5)
+            self._mv.release()
+            self._mm.close()
+            raise
+        finally:
+            os.unlink(shm_path)  # both sides have it mapped by now
+        self.fast_path = bool(msg[1].get("fast_path"))
+        self._proc = proc
+        self._db = db_w
+        self._db_fd = db_w.fileno()
+        self._status = st_r
+
+    # ------------------------------------------------------------------ hot path
+    def log_tick(self, values: tuple) -> None:
+        """Pack one tick (order = TICK_FIELDS) into the local batch. Loop thread only."""
+        TICK_STRUCT.pack_into(self._buf, self._off, *values)
+        self._off += TICK_SIZE
+        self._n += 1
+        if self._n >= self.batch_ticks or time.monotonic_ns() >= self._deadline:
+            self._handover()
+
+    def flush_pending(self) -> None:
+        """Hand the partial batch over now (e.g. when the loop pauses). Loop thread only."""
+        if self._n:
+            self._handover()
+
+    def _handover(self) -> None:
+        n, off = self._n, self._off
+        self._n = 0
+        self._off = 0
+        self._deadline = time.monotonic_ns() + BATCH_MAX_AGE_NS
+        if not self._publish(_ring.KIND_TICKS, memoryview(self._buf)[:off]):
+            self._ticks_dropped += n
+            self._batches_dropped += 1
+
+    def _publish(self, kind: int, payload) -> bool:
+        """Copy payload into a free slot and ring the doorbell. False = dropped."""
+        if self._closed or not self._started:
+            return False
+        with self._lock:
+            mm = self._mm
+            while self._w - _U64.unpack_from(mm, 0)[0] >= self.n_slots:
+                if not self.blocking or self._writer_gone():
+                    return False
+                time.sleep(0.0002)
+            off = _ring.HEADER + (self._w % self.n_slots) * self.slot_size
+            ln = len(payload)
+            _SLOT_HDR.pack_into(mm, off, kind, ln)
+            self._mv[off + 8 : off + 8 + ln] = payload
+            self._w += 1
+            _U64.pack_into(mm, 64, self._w)
+            try:
+                os.write(self._db_fd, b"\x01")
+            except OSError:  # writer died: nothing will consume it
+                self._w -= 1
+                return False
+            return True
+
+    def _writer_gone(self) -> bool:
+        return not self._proc.is_alive()
+
+    # ------------------------------------------------------------------ events / status
+    def log_event(self, log_time_ns: int, level: int, name: str, message: str) -> None:
+        payload = _ring.pack_event(log_time_ns, level, name, message, self.slot_size - 8)
+        if not self._publish(_ring.KIND_EVENT, payload):
+            self._events_dropped += 1
+
+    @property
+    def dropped_ticks(self) -> int:
+        return self._ticks_dropped
+
+    @property
+    def dropped_batches(self) -> int:
+        return self._batches_dropped
+
+    @property
+    def writer_error(self) -> str | None:
+        """Non-blocking: the writer's error message, or None while it is healthy."""
+        if self._error is None and self._started:
+            if _U32.unpack_from(self._mm, 8)[0] or not self._proc.is_alive():
+                self._drain_status(0)
+                if self._error is None and not self._proc.is_alive() and not self._closed:
+                    self._error = f"writer process died (exit code {self._proc.exitcode})"
+        return self._error
+
+    def _drain_status(self, timeout: float) -> dict | None:
+        done = None
+        try:
+            while self._status.poll(timeout):
+                msg = self._status.recv()
+                if msg[0] == "error" and self._error is None:
+                    self._error = msg[1]
+                elif msg[0] == "done":
+                    done = msg[1]
+                    if msg[1].get("writer_error") and self._error is None:
+                        self._error = msg[1]["writer_error"]
+                    break
+        except (EOFError, OSError):
+            pass
+        return done
+
+    # ------------------------------------------------------------------ close
+    def close(self, timeout: float = 60.0) -> LoggerStats:
+        if self._stats is not None:
+            return self._stats
+        if not self._started:
+            self._stats = LoggerStats()
+            return self._stats
+        self.flush_pending()
+        with self._lock:
+            self._closed = True
+            self._db.close()  # EOF -> writer drains the ring, finishes the file
+        done = self._drain_status(timeout)
+        self._proc.join(timeout if done is not None else 1.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(5)
+            if self._error is None:
+                self._error = "writer process did not finish in time (killed)"
+        if done is None and self._error is None:
+            self._error = f"writer process ended without a report (exit code {self._proc.exitcode})"
+        done = done or {}
+        self._status.close()
+        self._mv.release()
+        self._mm.close()
+        self._stats = LoggerStats(
+            ticks_logged=done.get("ticks_logged", 0),
+            ticks_dropped=self._ticks_dropped + done.get("ticks_discarded", 0),
+            batches_dropped=self._batches_dropped,
+            events_logged=done.get("events_logged", 0),
+            events_dropped=self._events_dropped + done.get("events_discarded", 0),
+            bytes_written=done.get("bytes_written", 0),
+            writer_error=self._error,
+            fast_path=self.fast_path,
+        )
+        return self._stats
+
+    def _atexit_close(self) -> None:
+        if self._started and self._stats is None:
+            try:
+                self.close(timeout=10.0)
+            except Exception:  # noqa: BLE001
+                pass
+
+    def __enter__(self) -> "McapLogger":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _atexit_hook(ref) -> None:
+    obj = ref()
+    if obj is not None:
+        obj._atexit_close()

@@ -1,0 +1,35 @@
+"""pytest fixtures for tests that need a SocketCAN vcan.
+
+Enable in tests/conftest.py with:   pytest_plugins = ["tests.harness.fixtures"]
+
+``vcan_env`` (session scope) is a :class:`tests.harness.vcan.VcanEnvironment` for
+vcan0: the host's own vcan where there is one, else a User-Mode-Linux guest per run.
+It skips (with the exact reason) only when no vcan can be obtained at all; with
+CI=true in the environment it fails instead, so that CI never passes an end-to-end
+test silently skipped.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.harness.vcan import VcanEnvironment, find_vcan, in_ci, last_reason
+
+
+def unavailable(reason: str, ci: bool | None = None) -> None:
+    """Skip outside CI, fail in CI (pytest outcome exceptions)."""
+    if in_ci() if ci is None else ci:
+        pytest.fail(f"vcan required in CI (CI=true): {reason}", pytrace=False)
+    pytest.skip(f"no vcan: {reason}")
+
+
+@pytest.fixture(scope="session")
+def vcan_env() -> VcanEnvironment:
+    env = find_vcan("vcan0")
+    if env is None:
+        unavailable(last_reason())
+    print(f"\n[vcan] {env.kind}: {env.description}; obtained in {env.setup_s:.2f} s")
+    try:
+        yield env
+    finally:
+        env.close()
