@@ -9,7 +9,7 @@ from __future__ import annotations
 import copy
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -22,9 +22,41 @@ DEFAULTS_FILE = Path(__file__).with_name("defaults") / "ewbd.yaml"
 _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
+class RealtimeParams(BaseModel):
+    """Real-time settings of the loop thread; each is applied or reported with the reason why not."""
+
+    model_config = _STRICT
+    sched_fifo_priority: int | None = Field(ge=1, le=99, description="SCHED_FIFO for the loop thread only")
+    cpu_affinity: list[int] | None = Field(description="CPUs the loop thread may run on")
+    mlockall: bool
+    gc: Literal["freeze", "disable", "none"] = Field(description="garbage collector around the loop")
+
+
 class LoopParams(BaseModel):
     model_config = _STRICT
     rate_hz: float = Field(gt=0, le=20000)
+    auto_arm: bool = Field(description="`ewbd run` arms by itself once the driver is healthy")
+    realtime: RealtimeParams
+    status_interval_s: float = Field(gt=0, description="live status line / notify STATUS period")
+
+
+class LoggingParams(BaseModel):
+    model_config = _STRICT
+    directory: str = Field(description="where `ewbd run` writes its MCAP when --log is not given")
+    batch_ticks: int = Field(ge=1, le=10000)
+    max_queued_batches: int = Field(ge=1)
+
+
+class CanParams(BaseModel):
+    """The CAN link to the driver board. Times in seconds; cyclic frames follow loop.rate_hz."""
+
+    model_config = _STRICT
+    channel: str | None = Field(description="null: can0 for --backend socketcan, vcan0 for --backend vcan")
+    bitrate: int = Field(gt=0)
+    heartbeat_wait_s: float = Field(gt=0, description="wait this long for the driver's heartbeat at start")
+    telemetry_timeout_s: float = Field(gt=0, description="no valid telemetry for this long: stale")
+    heartbeat_timeout_s: float = Field(gt=0, description="no valid status frame for this long: stale")
+    command_timeout_s: float = Field(gt=0, description="firmware: no valid command for this long -> output off, fault")
 
 
 class DesignParams(BaseModel):
@@ -42,6 +74,8 @@ class EwbdConfig(BaseModel):
     sensors: SensorParams
     controller: ControllerParams
     loop: LoopParams
+    logging: LoggingParams
+    can: CanParams
     design: DesignParams
 
     @property

@@ -77,6 +77,6 @@ def format_bus_load(report: dict[str, Any]) -> str:
                      f"{f['load_percent']:>6.2f}%")
     lines.append(f"{'total (cyclic)':<16} {'':>6} {'':>3} {'':<7} {'':>9} {'':>5} {'':>9} "
                  f"{report['total_bits_per_s']:>9.0f} {report['load_percent']:>6.2f}%")
-    lines.append(f"{'worst (+events at max repetition rate)':<66} "
+    lines.append(f"{'worst (+ event frames at 1/GenMsgDelayTime)':<68} "
                  f"{report['worst_bits_per_s']:>9.0f} {report['worst_load_percent']:>6.2f}%")
     return "\n".join(lines)

@@ -52,6 +52,7 @@ class Plant:
         self._tan_alpha = math.tan(math.radians(params.alpha_deg))
         self._k_force = params.caliper_stiffness_n_per_m * self._tan_alpha
         self._cache: dict[tuple[float, bool], _Discrete] = {}
+        self._mu_varies = params.mu_table is not None
         self._mu = params.mu_at(0.0)
         self._contact = self._discrete(self._mu, True)
         self._free = self._discrete(self._mu, False) if params.air_gap_enabled else None
@@ -91,17 +92,17 @@ class Plant:
 
     def step(self, voltage_v: float) -> float:
         """Apply ``voltage_v`` for one period; return the clamping force at the end of it."""
-        if self.params.mu_table is not None:
+        if self._mu_varies:
             mu = self.params.mu_at(self.time_s)
             if mu != self._mu:
                 self._mu = mu
                 self._contact = self._discrete(mu, True)
                 if self._free is not None:
                     self._free = self._discrete(mu, False)
-        d = self._contact if (self._free is None or self.x[0] >= 0.0) else self._free
+        x0, x1, x2, x3, x4 = self.x
+        d = self._contact if (self._free is None or x0 >= 0.0) else self._free
         a = d.ad
         b = d.bd
-        x0, x1, x2, x3, x4 = self.x
         u = voltage_v
         self.x = [
             a[0] * x0 + a[1] * x1 + a[2] * x2 + a[3] * x3 + a[4] * x4 + b[0] * u,

@@ -49,6 +49,26 @@ controller:
 
 loop:
   rate_hz: 1000.0
+  auto_arm: true                 # `ewbd run` arms once the driver is healthy (`ewbd serve` never does)
+  status_interval_s: 0.25
+  realtime:                      # applied to the loop thread only; each failure is reported, never ignored
+    sched_fifo_priority: null    # e.g. 80 (needs CAP_SYS_NICE)
+    cpu_affinity: null           # e.g. [1]
+    mlockall: false              # needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK
+    gc: freeze                   # freeze | disable | none: the garbage collector around the loop
+
+logging:
+  directory: runs                # `ewbd run` without --log writes runs/ewbd-<UTC time>.mcap
+  batch_ticks: 100               # ticks per record batch handed to the writer process
+  max_queued_batches: 64         # bounded queue; a full queue drops the batch, counted (never in --fast)
+
+can:
+  channel: null                  # null: can0 (--backend socketcan) or vcan0 (--backend vcan)
+  bitrate: 1000000
+  heartbeat_wait_s: 5.0
+  telemetry_timeout_s: 0.005
+  heartbeat_timeout_s: 0.1
+  command_timeout_s: 0.02
 
 design:                          # the sizing step of reference section 4
   braking_force_n: 7152.0

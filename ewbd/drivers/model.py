@@ -48,8 +48,11 @@ class ModelDriver(MotorDriver):
         plant = self.plant
         n = int(now_s / self._dt + 0.5) - plant.steps
         u = self._voltage if self._enabled else 0.0
-        for _ in range(n):
+        if n == 1:
             plant.step(u)
+        else:
+            for _ in range(n):
+                plant.step(u)
         x = plant.x
         r = self.sensors.read(x[2], x[4], plant.force_n)
         t = plant.steps * self._dt

@@ -94,15 +94,20 @@ class TickEncoder:
                 fl[:, j] = batch[f]
             finite = np.isfinite(fl)
             if not finite.all():
-                bad = ~finite.all(axis=1)
                 fl[~finite] = 0.0
             ab = np.abs(fl)
+            # tiny (incl. subnormal) magnitudes: 10**e would underflow -> exact slow path
+            odd = ~finite | ((ab < 1e-280) & (ab > 0))
+            if odd.any():
+                bad = odd.any(axis=1)
+                ab[odd] = 0.0
+                fl[odd] = 0.0
             with np.errstate(divide="ignore"):
                 e = np.floor(np.log10(ab))
             e[ab == 0] = MANTISSA_DIGITS - 1
             e -= MANTISSA_DIGITS - 1
             m = np.rint(fl / np.power(10.0, e))
-            # rounding can carry to 10**16: fine, still < 2**63 and exact decimal meaning
+            # rounding can carry to 10**16: still < 2**63 and the decimal value is right
             m_i = m.astype(np.int64)
             e_i = e.astype(np.int64)
             fpos = {f: j for j, f in enumerate(self.float_fields)}
@@ -140,6 +145,7 @@ class TickEncoder:
 
     @staticmethod
     def slow_body(spec: TopicSpec, row) -> str:
+        """json.dumps path for rows with non-finite (-> null) or tiny floats (exact repr)."""
         d = {}
         for f in spec.fields:
             v = row[f].item() if hasattr(row[f], "item") else row[f]

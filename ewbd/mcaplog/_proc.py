@@ -128,7 +128,7 @@ class _FastPath:
         self.maybe_finalize()
 
 
-def writer_main(cfg: dict[str, Any], doorbell_conn, status_conn) -> None:
+def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     import numpy as np
@@ -181,11 +181,12 @@ def writer_main(cfg: dict[str, Any], doorbell_conn, status_conn) -> None:
         try:
             status_conn.send(("start_failed", f"{type(e).__name__}: {e}"))
         finally:
+            ring.mv.release()
             mm.close()
         return
     status_conn.send(("ready", {"fast_path": fast is not None}))
 
-    fd = doorbell_conn.fileno()
+    fd = doorbell_fd
     flush_interval = cfg["flush_interval_s"]
     next_flush = time.monotonic() + flush_interval
     dirty = False
@@ -272,6 +273,7 @@ def writer_main(cfg: dict[str, Any], doorbell_conn, status_conn) -> None:
         raw.close()
     except Exception:  # noqa: BLE001
         pass
+    ring.mv.release()
     mm.close()
     try:
         status_conn.send(
@@ -289,3 +291,19 @@ def writer_main(cfg: dict[str, Any], doorbell_conn, status_conn) -> None:
         )
     except OSError:
         pass
+
+
+def main() -> None:
+    import pickle
+    import sys
+    from multiprocessing.connection import Connection
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    cfg = pickle.loads(sys.stdin.buffer.read())
+    status = Connection(cfg["status_fd"], readable=False)
+    writer_main(cfg, cfg["doorbell_fd"], status)
+
+
+if __name__ == "__main__":
+    main()

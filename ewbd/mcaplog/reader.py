@@ -95,7 +95,7 @@ def read_log(path: str | Path) -> LogData:
         if sc is not None:
             topic_schemas[ch.topic] = (sc.name, sc.encoding, bytes(sc.data))
         data = rows.get(cid, [])
-        t = np.array(times.get(cid, []), dtype=np.int64).reshape(-1, 2)
+        t = np.array(times.get(cid, []), dtype=np.uint64).reshape(-1, 2).view(np.int64)
         decoded = [json.loads(d) for d in data]
         if ch.topic == EVENTS_TOPIC:
             for (lt, _pt), d in zip(t.tolist(), decoded):

@@ -6,13 +6,17 @@ only; ``log_event``, ``dropped_ticks`` and ``writer_error`` may be called from a
 from __future__ import annotations
 
 import atexit
-import multiprocessing as mp
+import mmap
+import pickle
+import subprocess
+import sys
 import os
 import struct
 import tempfile
 import threading
 import time
 import weakref
+from multiprocessing.connection import Connection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -116,20 +120,21 @@ class McapLogger:
         atexit.register(_atexit_hook, weakref.ref(self))
 
     def _spawn(self) -> None:
-        ctx = mp.get_context("spawn")
+        # A plain subprocess (not multiprocessing "spawn"/"fork"): no fork of a threaded
+        # parent, and no re-import of the caller's __main__ module.
         size = _ring.shm_size(self.n_slots, self.slot_size)
         shm_dir = "/dev/shm" if os.path.isdir("/dev/shm") else None
         fd, shm_path = tempfile.mkstemp(prefix="ewbd-mcaplog-", dir=shm_dir)
         try:
             os.ftruncate(fd, size)
-            import mmap
-
             self._mm = mmap.mmap(fd, size)
         finally:
             os.close(fd)
         self._mv = memoryview(self._mm)
-        db_r, db_w = ctx.Pipe(duplex=False)
-        st_r, st_w = ctx.Pipe(duplex=False)
+        db_r, db_w = os.pipe()
+        st_r, st_w = os.pipe()
+        os.set_inheritable(db_r, True)
+        os.set_inheritable(st_w, True)
         cfg = {
             "path": str(self.path),
             "shm_path": shm_path,
@@ -143,38 +148,54 @@ class McapLogger:
             "chunk_size": self.chunk_size,
             "test_hooks": self._hooks,
             "public_api_only": self._public_api_only,
+            "doorbell_fd": db_r,
+            "status_fd": st_w,
         }
-        from ._proc import writer_main
-
-        proc = ctx.Process(target=writer_main, args=(cfg, db_r, st_w), name="ewbd-mcap-writer")
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[2])
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        status = Connection(st_r, writable=False)
+        proc = None
         try:
-            proc.start()
-            db_r.close()
-            st_w.close()
-            if not st_r.poll(30.0):
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "ewbd.mcaplog._proc"],
+                stdin=subprocess.PIPE,
+                pass_fds=(db_r, st_w),
+                env=env,
+                close_fds=True,
+            )
+            os.close(db_r)
+            os.close(st_w)
+            db_r = st_w = -1
+            proc.stdin.write(pickle.dumps(cfg))
+            proc.stdin.close()
+            if not status.poll(60.0):
                 raise LogPathError("MCAP writer process did not start")
             try:
-                msg = st_r.recv()
+                msg = status.recv()
             except EOFError:
-                msg = ("start_failed", f"writer process exited (code {proc.exitcode})")
+                proc.wait(5)
+                msg = ("start_failed", f"writer process exited (code {proc.returncode})")
             if msg[0] != "ready":
-                proc.join(5)
+                proc.wait(5)
                 raise LogPathError(f"cannot start MCAP writer for {self.path}: {msg[1]}")
         except BaseException:
-            db_w.close()
-            if proc.is_alive():
+            for x in (db_r, st_w, db_w):
+                if x >= 0:
+                    os.close(x)
+            status.close()
+            if proc is not None and proc.poll() is None:
                 proc.kill()
-            proc.join(5)
+                proc.wait(5)
             self._mv.release()
             self._mm.close()
             raise
         finally:
-            os.unlink(shm_path)  # both sides have it mapped by now
+            os.unlink(shm_path)  # both sides have it mapped by now (or it is not needed)
         self.fast_path = bool(msg[1].get("fast_path"))
         self._proc = proc
-        self._db = db_w
-        self._db_fd = db_w.fileno()
-        self._status = st_r
+        self._db_fd = db_w
+        self._status = status
 
     # ------------------------------------------------------------------ hot path
     def log_tick(self, values: tuple) -> None:
@@ -223,7 +244,7 @@ class McapLogger:
             return True
 
     def _writer_gone(self) -> bool:
-        return not self._proc.is_alive()
+        return self._proc.poll() is not None
 
     # ------------------------------------------------------------------ events / status
     def log_event(self, log_time_ns: int, level: int, name: str, message: str) -> None:
@@ -243,10 +264,10 @@ class McapLogger:
     def writer_error(self) -> str | None:
         """Non-blocking: the writer's error message, or None while it is healthy."""
         if self._error is None and self._started:
-            if _U32.unpack_from(self._mm, 8)[0] or not self._proc.is_alive():
+            if _U32.unpack_from(self._mm, 8)[0] or self._proc.poll() is not None:
                 self._drain_status(0)
-                if self._error is None and not self._proc.is_alive() and not self._closed:
-                    self._error = f"writer process died (exit code {self._proc.exitcode})"
+                if self._error is None and self._proc.poll() is not None and not self._closed:
+                    self._error = f"writer process died (exit code {self._proc.returncode})"
         return self._error
 
     def _drain_status(self, timeout: float) -> dict | None:
@@ -275,16 +296,17 @@ class McapLogger:
         self.flush_pending()
         with self._lock:
             self._closed = True
-            self._db.close()  # EOF -> writer drains the ring, finishes the file
+            os.close(self._db_fd)  # EOF -> writer drains the ring, finishes the file
         done = self._drain_status(timeout)
-        self._proc.join(timeout if done is not None else 1.0)
-        if self._proc.is_alive():
+        try:
+            self._proc.wait(timeout if done is not None else 1.0)
+        except subprocess.TimeoutExpired:
             self._proc.kill()
-            self._proc.join(5)
+            self._proc.wait(5)
             if self._error is None:
                 self._error = "writer process did not finish in time (killed)"
         if done is None and self._error is None:
-            self._error = f"writer process ended without a report (exit code {self._proc.exitcode})"
+            self._error = f"writer process ended without a report (exit code {self._proc.returncode})"
         done = done or {}
         self._status.close()
         self._mv.release()
