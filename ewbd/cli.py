@@ -63,6 +63,69 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from pathlib import Path
+    from datetime import datetime, timezone
+
+    from ewbd import daemon
+    from ewbd.errors import RunFaulted
+    from ewbd.profiles import parse_profile
+    extra = [f"loop.rate_hz={args.rate!r}"] if args.rate is not None else []
+    config, raw = _load(args, extra)
+    profile = parse_profile(args.profile)
+    if args.log == "none":
+        log = None
+    elif args.log:
+        log = Path(args.log)
+    else:
+        d = Path(config.logging.directory)
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise _log_error(f"log directory {d}: cannot create ({exc.strerror or exc})")
+        log = d / f"ewbd-{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}.mcap"
+    opts = daemon.RunOptions(backend=args.backend, channel=args.channel, profile=profile, duration_s=args.duration,
+                             log_path=log, fast=args.fast, live=sys.stderr.isatty() and not args.json,
+                             config_file=args.config)
+    summary = daemon.run(config, raw, opts)
+    if log is not None and summary.get("logger", {}).get("ticks_logged"):
+        from ewbd.report import load, report_steps
+        summary["steps"] = [s.as_dict() for s in report_steps(load(log))]
+    if args.json:
+        print(json.dumps(summary, indent=2, default=float))
+    else:
+        from ewbd.metrics import StepMetrics, format_table
+        print(daemon.format_summary(summary))
+        if "steps" in summary:
+            print(format_table([StepMetrics(**s) for s in summary["steps"]]))
+    if summary["loop"]["final_state"] == "fault":
+        print(f"ewbd: error: run ended in fault: {summary['loop']['fault_cause']}", file=sys.stderr)
+        return RunFaulted.exit_code
+    return 0
+
+
+def cmd_report(args) -> int:
+    from ewbd.metrics import format_table
+    from ewbd.report import load, plot, report_steps
+    log = load(args.log)
+    steps = report_steps(log)
+    if args.plot:
+        plot(log, args.plot)
+    if args.json:
+        print(json.dumps({"log": args.log, "truncated": log.truncated, "steps": [s.as_dict() for s in steps]},
+                         indent=2))
+    else:
+        if log.truncated:
+            print(f"note: {args.log} is truncated (read up to the last complete chunk)")
+        print(format_table(steps))
+    return 0
+
+
+def _log_error(message: str) -> EwbdError:
+    from ewbd.errors import LogPathError
+    return LogPathError(message)
+
+
 def _bad(message: str) -> EwbdError:
     from ewbd.errors import ConfigError
     return ConfigError(message)
@@ -80,6 +143,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--braking-force", type=float, metavar="N")
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.set_defaults(func=cmd_design)
+
+    p = sub.add_parser("run", help="the daemon: fixed-rate loop on a backend, MCAP log (default command)")
+    _config_args(p)
+    p.add_argument("--backend", default="sim", help="sim (model plant, default) | socketcan | vcan")
+    p.add_argument("--channel", help="CAN interface (default can0 for socketcan, vcan0 for vcan)")
+    p.add_argument("--rate", type=float, metavar="HZ", help="loop rate (sets loop.rate_hz)")
+    p.add_argument("--duration", type=float, metavar="S", help="run length (default: the profile's own)")
+    p.add_argument("--profile", default="step:10217", metavar="SPEC",
+                   help="step:FORCE_N[@T_S] | programme | FILE.yaml (default: step:10217)")
+    p.add_argument("--log", metavar="FILE.mcap", help="MCAP log (default: logging.directory/ewbd-<UTC>.mcap; none: no log)")
+    p.add_argument("--fast", action="store_true", help="simulated clock, as fast as possible (model backend only)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("report", help="step metrics of a logged run; --plot draws it")
+    p.add_argument("log", metavar="LOG.mcap")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plot", metavar="FILE.png")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("simulate", help="closed loop on the model, simulated clock, no I/O: step metrics")
     _config_args(p)

@@ -24,12 +24,14 @@ class ModelDriver(MotorDriver):
         self._voltage = 0.0
         self._enabled = False
         self._last_sample_time = None
+        self._t0 = None
 
     def open(self) -> None:
         self.plant.reset()
         self.sensors.reset()
         self._voltage = 0.0
         self._enabled = False
+        self._t0 = None
 
     def close(self) -> None:
         self._enabled = False
@@ -46,7 +48,10 @@ class ModelDriver(MotorDriver):
 
     def read(self, now_s: float) -> TelemetrySample:
         plant = self.plant
-        n = int(now_s / self._dt + 0.5) - plant.steps
+        if self._t0 is None:
+            self._t0 = now_s  # plant time zero is the first read
+        # whole periods elapsed (floor: a late wake-up within a period adds no step)
+        n = int((now_s - self._t0) / self._dt + 1e-6) - plant.steps
         u = self._voltage if self._enabled else 0.0
         if n == 1:
             plant.step(u)
@@ -55,7 +60,7 @@ class ModelDriver(MotorDriver):
                 plant.step(u)
         x = plant.x
         r = self.sensors.read(x[2], x[4], plant.force_n)
-        t = plant.steps * self._dt
+        t = self._t0 + plant.steps * self._dt  # on the loop's clock
         self._last_sample_time = t
         return TelemetrySample(t, r[0], r[1], r[2], r[3],
                                DriverState.ARMED if self._enabled else DriverState.DISARMED, 0, self._enabled)

@@ -1,7 +1,9 @@
 """One control cycle, shared by the simulation engine and the daemon's loop.
 
 read -> update -> write, as ros2_control does it: the same object runs a simulated
-step in the engine, a ``--fast`` tick and a real-time tick, so all three agree.
+step in the engine, a ``--fast`` tick and a real-time tick, so all three agree. The
+runner calls the three phases itself (to time them and to check safety between read
+and update); the engine calls ``tick``.
 """
 from __future__ import annotations
 
@@ -21,13 +23,23 @@ class ControlCycle:
         self.setpoint_n = 0.0
         self.sample: TelemetrySample | None = None
 
-    def tick(self, now_s: float, run_time_s: float) -> TelemetrySample | None:
-        """One period: newest telemetry as of ``now_s``, the setpoint at ``run_time_s``, command out."""
-        s = self.driver.read(now_s)
-        self.sample = s
+    def read(self, now_s: float) -> TelemetrySample | None:
+        s = self.sample = self.driver.read(now_s)
+        return s
+
+    def update(self, run_time_s: float) -> float:
+        """The controller on the newest sample; the setpoint is taken at ``run_time_s``."""
         r = self.setpoint_n = self.setpoint_at(run_time_s)
-        if s is None:  # no telemetry yet: hold the output at zero
-            self.driver.command_voltage(0.0)
-            return None
-        self.driver.command_voltage(self.controller.update(r, s.force_n))
+        s = self.sample
+        if s is None:  # no telemetry yet: nothing to act on
+            return 0.0
+        return self.controller.update(r, s.force_n)
+
+    def write(self, voltage_v: float) -> None:
+        self.driver.command_voltage(voltage_v)
+
+    def tick(self, now_s: float, run_time_s: float) -> TelemetrySample | None:
+        """One whole period: newest telemetry as of ``now_s``, the setpoint at ``run_time_s``, command out."""
+        s = self.read(now_s)
+        self.write(self.update(run_time_s))
         return s

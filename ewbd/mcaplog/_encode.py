@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+from itertools import chain
 
 import numpy as np
 
@@ -29,8 +30,8 @@ _HDR_DTYPE = np.dtype(
 )
 MSG_HEADER_SIZE = _HDR_DTYPE.itemsize  # 31
 _SEP = "\x1f"  # unit separator: never produced by %d or the field names
+_SEP_B = _SEP.encode()
 MANTISSA_DIGITS = 16
-_H_RANGE = np.arange(MSG_HEADER_SIZE, dtype=np.int64)
 
 
 def _json_value(v):
@@ -157,9 +158,7 @@ class TickEncoder:
         n = len(batch)
         k = self.n_topics
         text_b, _bad = self.json_text(batch)
-        tb = np.frombuffer(text_b, dtype=np.uint8)
-        is_sep = tb == 0x1F
-        sep_pos = np.flatnonzero(is_sep)
+        sep_pos = np.flatnonzero(np.frombuffer(text_b, dtype=np.uint8) == 0x1F)
         lens = np.diff(sep_pos, prepend=-1) - 1
         log_t = np.repeat(batch["log_time_ns"], k)
         pub_t = log_t.copy()
@@ -177,19 +176,14 @@ class TickEncoder:
         sizes = lens + H
         rel = np.zeros(n * k, dtype=np.int64)
         np.cumsum(sizes[:-1], out=rel[1:])
-        total = int(rel[-1] + sizes[-1]) if n else 0
-        out = np.empty(total, dtype=np.uint8)
-        mask = np.zeros(total, dtype=bool)
-        hidx = (rel[:, None] + _H_RANGE).ravel()
-        mask[hidx] = True
-        out[hidx] = np.frombuffer(hdr.tobytes(), dtype=np.uint8)
-        out[~mask] = tb[~is_sep]
-        return EncodedBatch(out.tobytes(), log_t, pub_t, chans, rel, n, k, text_b)
+        hb = memoryview(hdr.tobytes())
+        parts = text_b.split(_SEP_B)
+        parts.pop()
+        records = b"".join(chain.from_iterable(zip([hb[o : o + H] for o in range(0, n * k * H, H)], parts)))
+        return EncodedBatch(records, log_t, pub_t, chans, rel, n, k, parts)
 
     def bodies(self, enc: EncodedBatch) -> list[bytes]:
-        parts = enc.bodies.split(_SEP.encode())
-        parts.pop()
-        return parts
+        return enc.bodies
 
 
 def log_event_json(log_time_ns: int, level: int, name: str, message: str, file: str = "", line: int = 0) -> bytes:

@@ -1,0 +1,235 @@
+"""`ewbd run`: the daemon on a backend, a profile, a log; signals; the summary.
+
+Order matters for bad input: everything is validated first, then the backend opened,
+then the log file created; a failure at any step leaves nothing behind.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ewbd import __version__
+from ewbd.config import EwbdConfig
+from ewbd.controller import PID
+from ewbd.drivers import BACKENDS
+from ewbd.engine import n_ticks
+from ewbd.errors import ConfigError, LogPathError, RunFaulted
+from ewbd.loop.clock import MonotonicClock, SimulatedClock
+from ewbd.loop.cycle import ControlCycle
+from ewbd.loop.realtime import GcGuard, apply_process_settings, apply_thread_settings
+from ewbd.loop.runner import WARNING, LoopReport, LoopRunner, NullSink
+from ewbd.profiles import Profile
+from ewbd.safety import Safety
+
+
+@dataclass
+class RunOptions:
+    backend: str = "sim"
+    channel: str | None = None
+    profile: Profile | None = None
+    duration_s: float | None = None
+    log_path: Path | None = None
+    fast: bool = False
+    live: bool = False
+    config_file: str | None = None
+
+
+def check_log_path(path: Path) -> None:
+    """Refuse an unwritable log path before anything starts."""
+    if path.is_dir():
+        raise LogPathError(f"log file {path}: is a directory")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise LogPathError(f"log file {path}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise LogPathError(f"log file {path}: not writable")
+
+
+def _versions() -> dict[str, str]:
+    import can
+    import control
+    import mcap
+    import scipy
+    return {"ewbd": __version__, "python": platform.python_version(), "numpy": np.__version__,
+            "scipy": scipy.__version__, "control": control.__version__, "python-can": can.__version__,
+            "mcap": getattr(mcap, "__version__", "?"), "platform": platform.platform()}
+
+
+def _pctl(values, q) -> float:
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
+
+
+def loop_summary(rep: LoopReport, rate_hz: float) -> dict:
+    return {"ticks": rep.ticks, "rate_hz": rate_hz, "overruns": rep.overruns, "skipped_periods": rep.skipped_periods,
+            "lateness_us_p50": _pctl(rep.lateness_us, 50), "lateness_us_p99": _pctl(rep.lateness_us, 99),
+            "lateness_us_max": rep.max_lateness_us, "compute_us_p50": _pctl(rep.compute_us, 50),
+            "compute_us_p99": _pctl(rep.compute_us, 99), "read_us_p50": _pctl(rep.read_us, 50),
+            "final_state": rep.final_state, "fault_cause": rep.fault_cause, "stopped_by": rep.stopped_by}
+
+
+class _StatusLine(threading.Thread):
+    """Live view on a terminal: reads the loop's size-1 status queue, never blocks the loop."""
+
+    def __init__(self, q: queue.Queue, stream):
+        super().__init__(name="ewbd-status", daemon=True)
+        self.q, self.stream, self.done = q, stream, threading.Event()
+
+    def run(self) -> None:
+        while not self.done.is_set():
+            try:
+                s = self.q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self.stream.write(f"\r{s['t_s']:8.2f} s  {s['state']:<8}  setpoint {s['setpoint_n']:8.0f} N  "
+                              f"force {s['force_n']:8.0f} N  late {s['lateness_us']:7.1f} us  "
+                              f"overruns {s['overruns']}   ")
+            self.stream.flush()
+        self.stream.write("\n")
+
+
+def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
+    """Run the daemon; returns the summary. Raises RunFaulted when the run ended in a fault."""
+    if opts.backend not in BACKENDS:
+        raise ConfigError(f"--backend {opts.backend}: unknown (available: {', '.join(sorted(BACKENDS))})")
+    cls = BACKENDS[opts.backend]
+    if opts.fast and not cls.supports_fast:
+        raise ConfigError(f"--fast needs a backend with a simulated clock (sim), not {opts.backend}")
+    if opts.duration_s is not None and not opts.duration_s >= 0:
+        raise ConfigError(f"--duration {opts.duration_s}: must be >= 0 s")
+    if opts.log_path is not None:
+        check_log_path(opts.log_path)
+    profile = opts.profile
+    duration = profile.duration_s if opts.duration_s is None else opts.duration_s
+    warnings = list(config.plant.warnings())
+
+    driver = cls(config, channel=opts.channel)
+    driver.open()  # may raise InterfaceError etc.: nothing else has started
+    sink = NullSink()
+    try:
+        pid = PID(config.controller, config.dt_s)
+        cycle = ControlCycle(driver, pid, profile.value)
+        with_plant = driver.plant_state() is not None
+        if opts.log_path is not None:
+            from ewbd.mcaplog.writer import McapLogger
+            meta = {
+                "config": {"yaml": yaml.safe_dump(raw_config, sort_keys=False), "backend": opts.backend,
+                           "profile": profile.name, "duration_s": repr(duration), "fast": str(opts.fast)},
+                "versions": _versions(),
+                "controller": {k: repr(v) for k, v in pid.coefficients().items()},
+            }
+            attachments = [("effective-config.yaml", "application/yaml",
+                            yaml.safe_dump(raw_config, sort_keys=False).encode())]
+            if opts.config_file:
+                attachments.append((Path(opts.config_file).name, "application/yaml",
+                                    Path(opts.config_file).read_bytes()))
+            sink = McapLogger(opts.log_path, metadata=meta, attachments=attachments, with_plant=with_plant,
+                              blocking=opts.fast, batch_ticks=config.logging.batch_ticks,
+                              max_queued_batches=config.logging.max_queued_batches)
+            sink.start()
+        clock = SimulatedClock() if opts.fast else MonotonicClock()
+        # log_time = epoch at start + loop-clock time since start: never jumps
+        epoch_offset_ns = time.time_ns() - int(clock.now() * 1e9)
+        stop = threading.Event()
+        status_q: queue.Queue = queue.Queue(maxsize=1)
+        stale = None if opts.backend == "sim" else config.can.telemetry_timeout_s
+        runner = LoopRunner(cycle=cycle, safety=Safety(config, stale), clock=clock, rate_hz=config.loop.rate_hz,
+                            n_ticks=n_ticks(duration, config.loop.rate_hz), sink=sink,
+                            epoch_offset_ns=epoch_offset_ns, auto_arm=config.loop.auto_arm, with_plant=with_plant,
+                            stop=stop, status=status_q if opts.live else None,
+                            status_interval_s=config.loop.status_interval_s)
+        rep = _run_threaded(runner, config, opts, stop, status_q, warnings)
+    finally:
+        try:
+            driver.command_voltage(0.0)
+            driver.disable()
+        finally:
+            driver.close()
+            stats = sink.close() if hasattr(sink, "close") else None
+    summary = {"backend": opts.backend, "profile": profile.name, "fast": opts.fast,
+               "log": str(opts.log_path) if opts.log_path else None, "warnings": warnings,
+               "loop": loop_summary(rep, config.loop.rate_hz)}
+    if stats is not None:
+        summary["logger"] = {"ticks_logged": stats.ticks_logged, "ticks_dropped": stats.ticks_dropped,
+                             "batches_dropped": stats.batches_dropped, "events_logged": stats.events_logged,
+                             "bytes_written": stats.bytes_written, "writer_error": stats.writer_error}
+    if rep.final_state == "fault":
+        summary["fault"] = rep.fault_cause
+    return summary
+
+
+def _run_threaded(runner: LoopRunner, config, opts: RunOptions, stop, status_q, warnings) -> LoopReport:
+    """The loop in its own thread (real-time settings apply to it only); signals here in the main thread."""
+    result: dict = {}
+    rt = config.loop.realtime
+
+    def body() -> None:
+        if not opts.fast:
+            for w in apply_thread_settings(rt):
+                warnings.append(w)
+                runner.event(runner.clock.now(), WARNING, "realtime", w)
+        try:
+            with GcGuard(rt.gc):
+                result["report"] = runner.run()
+        except BaseException as exc:  # noqa: BLE001  (reported by the main thread)
+            result["error"] = exc
+
+    if not opts.fast:
+        warnings.extend(apply_process_settings(rt))
+    for w in warnings:
+        print(f"ewbd: warning: {w}", file=sys.stderr)
+    stopped_by: list[str] = []
+
+    def on_signal(signum, _frame) -> None:
+        stopped_by.append(signal.Signals(signum).name)
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    viewer = _StatusLine(status_q, sys.stderr) if opts.live else None
+    if viewer:
+        viewer.start()
+    loop = threading.Thread(target=body, name="ewbd-loop")
+    loop.start()
+    try:
+        while loop.is_alive():
+            loop.join(0.1)
+    finally:
+        stop.set()
+        loop.join()
+        for s, h in old.items():
+            signal.signal(s, h)
+        if viewer:
+            viewer.done.set()
+            viewer.join(1.0)
+    if "error" in result:
+        raise result["error"]
+    rep = result["report"]
+    rep.stopped_by = stopped_by[0] if stopped_by else None
+    return rep
+
+
+def format_summary(summary: dict) -> str:
+    lp = summary["loop"]
+    lines = [f"run: backend {summary['backend']}, profile {summary['profile']}, "
+             f"{'fast (simulated clock)' if summary['fast'] else 'real time'}, {lp['ticks']} ticks at {lp['rate_hz']:g} Hz"
+             + (f", stopped by {lp['stopped_by']}" if lp["stopped_by"] else ""),
+             f"  loop: lateness p50 {lp['lateness_us_p50']:.1f} us, p99 {lp['lateness_us_p99']:.1f} us, "
+             f"max {lp['lateness_us_max']:.1f} us; compute p50 {lp['compute_us_p50']:.1f} us, "
+             f"p99 {lp['compute_us_p99']:.1f} us; overruns {lp['overruns']} ({lp['skipped_periods']} periods skipped)",
+             f"  state at the end: {lp['final_state']}" + (f" ({lp['fault_cause']})" if lp["fault_cause"] else "")]
+    lg = summary.get("logger")
+    if lg:
+        lines.append(f"  log: {summary['log']}: {lg['ticks_logged']} ticks, {lg['bytes_written']} bytes, "
+                     f"dropped {lg['ticks_dropped']} ticks" + (f", writer error: {lg['writer_error']}"
+                                                                 if lg["writer_error"] else ""))
+    return "\n".join(lines)

@@ -1,0 +1,75 @@
+"""Real-time settings for the loop thread: each applied, or reported with why not."""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import errno
+import gc
+import os
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def _why(exc: OSError) -> str:
+    if exc.errno == errno.EPERM:
+        return "not permitted (needs root, CAP_SYS_NICE or an rtprio limit)"
+    return exc.strerror or str(exc)
+
+
+PR_SET_TIMERSLACK = 29
+
+
+def apply_thread_settings(rt) -> list[str]:
+    """Apply SCHED_FIFO and CPU affinity to the calling thread. Returns one warning per setting not applied."""
+    warnings = []
+    # the default 50 us timer slack of a normal thread would add up to 50 us to every wake-up
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    if libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) != 0:
+        warnings.append(f"realtime: timer slack not reduced: {os.strerror(ctypes.get_errno())}")
+    if rt.sched_fifo_priority is not None:
+        try:
+            # pid 0 on Linux is the calling thread: the loop thread only, not the process
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt.sched_fifo_priority))
+        except OSError as exc:
+            warnings.append(f"realtime: SCHED_FIFO priority {rt.sched_fifo_priority} not applied: {_why(exc)}")
+    if rt.cpu_affinity is not None:
+        try:
+            os.sched_setaffinity(0, set(rt.cpu_affinity))
+        except (OSError, ValueError) as exc:
+            warnings.append(f"realtime: CPU affinity {rt.cpu_affinity} not applied: "
+                            f"{_why(exc) if isinstance(exc, OSError) else exc}")
+    return warnings
+
+
+def apply_process_settings(rt) -> list[str]:
+    warnings = []
+    if rt.mlockall:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+            err = ctypes.get_errno()
+            why = "not permitted (needs CAP_IPC_LOCK or RLIMIT_MEMLOCK)" if err in (errno.EPERM, errno.ENOMEM) \
+                else os.strerror(err)
+            warnings.append(f"realtime: mlockall not applied: {why}")
+    return warnings
+
+
+class GcGuard:
+    """Freeze (or disable) the garbage collector around the loop, restore after."""
+
+    def __init__(self, mode: str):
+        self.mode = mode
+        self._was_enabled = gc.isenabled()
+
+    def __enter__(self) -> "GcGuard":
+        if self.mode in ("freeze", "disable"):
+            gc.collect()
+            gc.freeze()  # everything alive now is never scanned again
+        if self.mode == "disable":
+            gc.disable()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.mode == "disable" and self._was_enabled:
+            gc.enable()
+        if self.mode in ("freeze", "disable"):
+            gc.unfreeze()
