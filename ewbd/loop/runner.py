@@ -105,7 +105,7 @@ class LoopRunner:
     # --- events (cheap: the sink queues them to the writer process) ---
     def event(self, t_s: float, level: int, name: str, message: str) -> None:
         self.report.events.append((t_s, level, name, message))
-        self.sink.log_event(self.epoch_offset_ns + int(t_s * 1e9), level, name, message)
+        self.sink.log_event(self.epoch_offset_ns + round(t_s * 1e9), level, name, message)
 
     def _safe_state(self) -> None:
         self.driver.command_voltage(0.0)
@@ -167,11 +167,11 @@ class LoopRunner:
                 time.sleep(self.test_stall_s)
                 self.test_stall_s = 0.0
             compute_us = (t2 - t0) * 1e6
-            log_ns = offset + int(deadline * 1e9)
+            log_ns = offset + round(deadline * 1e9)
             x = driver.plant_state() if with_plant else None
             if s is not None:
                 r = cycle.setpoint_n
-                sink.log_tick((k, log_ns, offset + int(s.time_s * 1e9), s.current_a, s.encoder_counts,
+                sink.log_tick((k, log_ns, offset + round(s.time_s * 1e9), s.current_a, s.encoder_counts,
                                s.encoder_angle_rad, s.force_n, r, r - s.force_n, u,
                                pid.p_term_v if state is LoopState.ARMED else 0.0,
                                pid.i_term_v if state is LoopState.ARMED else 0.0,

@@ -1,0 +1,401 @@
+"""A simulated EWB driver firmware on a CAN bus: ``ewbd firmware-sim``.
+
+It behaves as the driver board does, over the same protocol module as the daemon
+(``firmware_protocol``, from the DBC): it receives PC_DriverCmd / PC_EStop /
+PC_FaultReset, applies the commanded voltage to the ``sim_backend`` plant at its own
+fixed rate (plant dt = 1/rate, absolute deadlines on ``time.monotonic``), and sends
+DRV_Telemetry every period and DRV_Status at its (absolute, 10 ms) cycle time, each
+with its alive counter and E2E CRC.
+
+Driver state machine (``DriverState``)::
+
+    DISARMED --valid enabled command, no fault latched--> ARMED
+    ARMED    --valid disabled command--> DISARMED
+    any      --fault latched--> FAULT (output off)
+    FAULT    --PC_FaultReset (Request=1)--> DISARMED (faults whose cause is gone cleared)
+
+Faults (bits of DRV_Status ``Sts_Flt_*``):
+
+* CmdTimeout: while ARMED, no valid PC_DriverCmd for ``can.command_timeout_s``.
+  Supervision runs only while armed (a disarmed output has nothing to protect, and a
+  PC that is not running yet or has exited cleanly is not a fault).
+* BadCrc / CounterError: a received PC frame with a bad E2E CRC, or a PC_DriverCmd /
+  PC_FaultReset whose alive counter repeats (stale or replayed frame) or jumps by more
+  than ``max_lost`` + 1. Such a frame is ALWAYS rejected (never applied). By default
+  (``latch_bad_frames=True``) it also latches the fault: the DBC says the driver
+  "disables its output on command timeout, bad CRC or counter error", and on a CAN
+  bus, whose own CRC already catches line errors, an E2E failure means a broken
+  sender or gateway. With ``latch_bad_frames=False`` the bit is only reported in the
+  next DRV_Status and the rejected frame is otherwise ignored (the command timeout
+  then covers a sender that keeps failing).
+  The command counter is resynchronised (the next counter is taken as is) after a
+  gap longer than the command timeout, so a restarted daemon is no counter error;
+  event frames (E-stop, reset) likewise after ``EVENT_RESYNC_S``.
+* EStop: PC_EStop with Active=1 (honoured even with a repeated counter: it is the
+  safe direction), or the simulated hardware input (``hardware_estop``), which also
+  sends DRV_EStop, repeated every GenMsgDelayTime while active.
+
+Cmd_Mode COAST and BRAKE are both modelled as 0 V at the motor terminals (the plant
+has no open-circuit mode). Voltages are clamped to +-``max_voltage_v`` (12 V, the
+driver's accepted range) and the supply.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import time
+from typing import Any
+
+from ewbd.drivers.base import DriverState
+from ewbd.errors import ConfigError, EwbdError
+from firmware_protocol import (DRIVER_NODE, CounterStatus, CrcError, LengthError, get_protocol,
+                               wrap_counts)
+
+EVENT_RESYNC_S = 1.0
+
+
+class FirmwareSimError(EwbdError):
+    """The firmware simulator cannot run (bad arguments, bus failure)."""
+
+    exit_code = 2
+
+
+class FirmwareSim:
+    """One simulated driver board on ``bus`` (a python-can bus); ``step(now_s)`` runs one
+    firmware period: drain the received frames, supervise, drive the plant, send."""
+
+    def __init__(self, config, bus, rate_hz: float | None = None, *, protocol_version: int | None = None,
+                 latch_bad_frames: bool = True, max_lost: int = 1, supply_v: float = 24.0,
+                 temperature_c: float = 25.0, max_voltage_v: float = 12.0):
+        import can  # noqa: F401  (the bus is a python-can bus)
+        from sim_backend.plant import Plant
+        from sim_backend.sensors import Sensors
+        self._can = can
+        self.config = config
+        self.bus = bus
+        self.proto = proto = get_protocol()
+        self.rate_hz = float(rate_hz or config.loop.rate_hz)
+        if not self.rate_hz > 0:
+            raise FirmwareSimError(f"firmware rate {self.rate_hz!r} Hz: must be > 0")
+        self.dt_s = 1.0 / self.rate_hz
+        self.plant = Plant(config.plant, self.dt_s)
+        self.sensors = Sensors(config.sensors)
+        self.status_period_s = proto.cycle_time_s("DRV_Status", self.rate_hz)
+        self.estop_delay_s = (proto.spec("DRV_EStop").delay_time_ms or 10) / 1000.0
+        self.command_timeout_s = config.can.command_timeout_s
+        self.protocol_version = proto.version if protocol_version is None else protocol_version
+        self.latch_bad_frames = latch_bad_frames
+        self.max_lost = max_lost
+        self.supply_v = supply_v
+        self.temperature_c = temperature_c
+        self.max_voltage_v = min(max_voltage_v, supply_v)
+        self._fault_names = tuple(proto.fault_signals("DRV_Status"))
+        self.bit = {n.split("_Flt_", 1)[1]: 1 << i for i, n in enumerate(self._fault_names)}
+        self._ids = {proto.frame_id(n): n for n in proto.rx_frames(DRIVER_NODE)}
+        self._tx_counter = {n: 0 for n in proto.tx_frames(DRIVER_NODE)}
+        self._msgs = {n: can.Message(arbitration_id=proto.frame_id(n), is_extended_id=False,
+                                     data=bytes(proto.spec(n).dlc)) for n in proto.tx_frames(DRIVER_NODE)}
+        self._i_lim = proto.signal_range("DRV_Telemetry", "Tlm_Current")
+        self._f_lim = proto.signal_range("DRV_Telemetry", "Tlm_ClampForce")
+        self.reset()
+
+    def reset(self) -> None:
+        """Power-on state."""
+        self.plant.reset()
+        self.sensors.reset()
+        self.state = DriverState.DISARMED
+        self.faults = 0            # latched fault bits
+        self.reported = 0          # non-latched bits for the next status (latch_bad_frames=False)
+        self.output_enabled = False
+        self.voltage_cmd_v = 0.0
+        self.cmd_enable = False
+        self.cmd_mode = 0
+        self.applied_v = 0.0
+        self.last_cmd_s: float | None = None
+        self._last_event_s: dict[str, float] = {}
+        self._checkers = self.proto.counter_checkers(DRIVER_NODE, self.max_lost)
+        self._next_status_s: float | None = None
+        self._next_drv_estop_s: float | None = None
+        self.hw_estop_active = False
+        self.now_s = 0.0
+        # counters
+        self.rx_frames = self.commands = self.crc_errors = self.length_errors = 0
+        self.counter_errors = self.unknown_frames = self.error_frames = 0
+        self.tx_frames = self.tx_errors = 0
+        self.telemetry_sent = self.status_sent = 0
+        self.estops = self.fault_resets = 0
+
+    # ---------------------------------------------------------------- faults
+    def latch(self, name: str) -> None:
+        self.faults |= self.bit[name]
+        self.state = DriverState.FAULT
+        self.output_enabled = False
+
+    def _bad_frame(self, name: str) -> None:
+        if self.latch_bad_frames:
+            self.latch(name)
+        else:
+            self.reported |= self.bit[name]
+
+    def hardware_estop(self, active: bool = True) -> None:
+        """The simulated hardware E-stop input."""
+        self.hw_estop_active = active
+        if active:
+            self.latch("EStop")
+            self._next_drv_estop_s = None  # send at the next step
+
+    # --------------------------------------------------------------- receive
+    def _handle(self, msg, now_s: float) -> None:
+        if msg.is_error_frame:
+            self.error_frames += 1
+            return
+        self.rx_frames += 1
+        name = None if (msg.is_extended_id or msg.is_remote_frame) else self._ids.get(msg.arbitration_id)
+        if name is None:
+            self.unknown_frames += 1
+            return
+        try:
+            frame = self.proto.decode(msg.arbitration_id, msg.data)
+        except CrcError:
+            self.crc_errors += 1
+            self._bad_frame("BadCrc")
+            return
+        except LengthError:
+            self.length_errors += 1
+            self._bad_frame("BadCrc")
+            return
+        sig = frame.signals
+        checker = self._checkers[name]
+        if name == "PC_DriverCmd":
+            if self.last_cmd_s is None or now_s - self.last_cmd_s > self.command_timeout_s:
+                checker.reset()
+        else:
+            last = self._last_event_s.get(name)
+            if last is None or now_s - last > EVENT_RESYNC_S:
+                checker.reset()
+            self._last_event_s[name] = now_s
+        res = checker.check(frame.counter)
+        counter_ok = checker.tolerated(res)
+        if name == "PC_EStop":
+            if not counter_ok:
+                self.counter_errors += 1
+            if sig["PcEStop_Active"]:  # the safe direction: always honoured
+                self.estops += 1
+                self.latch("EStop")
+            return
+        if not counter_ok:
+            self.counter_errors += 1
+            self._bad_frame("CounterError")
+            return
+        if name == "PC_DriverCmd":
+            self.commands += 1
+            self.last_cmd_s = now_s
+            self.voltage_cmd_v = sig["Cmd_Voltage"]
+            self.cmd_enable = bool(sig["Cmd_OutputEnable"])
+            self.cmd_mode = int(sig["Cmd_Mode"])
+            if self.faults:
+                self.state = DriverState.FAULT
+            elif self.cmd_enable:
+                self.state = DriverState.ARMED
+            else:
+                self.state = DriverState.DISARMED
+        elif name == "PC_FaultReset" and sig["FltRst_Request"]:
+            self.fault_resets += 1
+            keep = self.bit["EStop"] if self.hw_estop_active else 0
+            self.faults &= keep
+            self.reported = 0
+            self.cmd_enable = False
+            self.state = DriverState.FAULT if self.faults else DriverState.DISARMED
+
+    # ------------------------------------------------------------------ send
+    def _send(self, name: str, signals: dict) -> None:
+        counter = self._tx_counter[name]
+        _, data = self.proto.encode(name, signals, counter)
+        msg = self._msgs[name]
+        msg.data = bytearray(data)
+        try:
+            self.bus.send(msg, timeout=0)
+        except (self._can.CanError, OSError):
+            self.tx_errors += 1
+            return
+        self._tx_counter[name] = (counter + 1) & 0x0F
+        self.tx_frames += 1
+
+    def _status_signals(self) -> dict[str, Any]:
+        bits = self.faults | self.reported
+        s = {n: (bits >> i) & 1 for i, n in enumerate(self._fault_names)}
+        s.update(Sts_DriverState=int(self.state), Sts_OutputEnabled=int(self.output_enabled),
+                 Sts_FaultActive=1 if bits else 0, Sts_SupplyVoltage=round(self.supply_v, 2),
+                 Sts_Temperature=round(self.temperature_c), Sts_ProtocolVersion=self.protocol_version)
+        return s
+
+    def send_status(self) -> None:
+        self._send("DRV_Status", self._status_signals())
+        self.status_sent += 1
+        self.reported = 0
+
+    def send_telemetry(self) -> None:
+        plant = self.plant
+        x = plant.x
+        cur, counts, _angle, force = self.sensors.read(x[2], x[4], plant.force_n)
+        lo, hi = self._i_lim
+        cur = lo if cur < lo else hi if cur > hi else cur
+        lo, hi = self._f_lim
+        force = lo if force < lo else hi if force > hi else force
+        if not math.isfinite(cur) or not math.isfinite(force):
+            self.latch("Internal")
+            cur = force = 0.0
+        self._send("DRV_Telemetry", {
+            "Tlm_DriverState": int(self.state), "Tlm_OutputEnabled": int(self.output_enabled),
+            "Tlm_FaultActive": 1 if (self.faults | self.reported) else 0,
+            "Tlm_EncoderCounts": wrap_counts(counts), "Tlm_Current": cur, "Tlm_ClampForce": force})
+        self.telemetry_sent += 1
+
+    # ------------------------------------------------------------------ step
+    def step(self, now_s: float, periods: int = 1) -> None:
+        """One firmware period ending at ``now_s`` (``periods`` > 1: the plant catches up
+        on periods the process missed; telemetry is still sent once)."""
+        self.now_s = now_s
+        bus = self.bus
+        while True:
+            msg = bus.recv(0.0)
+            if msg is None:
+                break
+            self._handle(msg, now_s)
+        if (self.state is DriverState.ARMED and self.last_cmd_s is not None
+                and now_s - self.last_cmd_s > self.command_timeout_s):
+            self.latch("CmdTimeout")
+        self.output_enabled = self.state is DriverState.ARMED and self.cmd_enable and not self.faults
+        u = 0.0
+        if self.output_enabled and self.cmd_mode == 0:
+            lim = self.max_voltage_v
+            v = self.voltage_cmd_v
+            u = -lim if v < -lim else lim if v > lim else v
+        self.applied_v = u
+        for _ in range(max(1, periods)):
+            self.plant.step(u)
+        self.send_telemetry()
+        if self._next_status_s is None or now_s >= self._next_status_s - 1e-9:
+            self.send_status()
+            nxt = (now_s if self._next_status_s is None else self._next_status_s) + self.status_period_s
+            self._next_status_s = nxt if nxt > now_s else now_s + self.status_period_s
+        if self.hw_estop_active and (self._next_drv_estop_s is None or now_s >= self._next_drv_estop_s):
+            self._send("DRV_EStop", {"DrvEStop_Active": 1})
+            self._next_drv_estop_s = now_s + self.estop_delay_s
+
+    def output_off(self) -> None:
+        """Shut down: output off, one last telemetry + status saying so."""
+        self.state = DriverState.FAULT if self.faults else DriverState.DISARMED
+        self.cmd_enable = False
+        self.output_enabled = False
+        self.applied_v = 0.0
+        self.send_telemetry()
+        self.send_status()
+
+    def counters(self) -> dict[str, int]:
+        keys = ("rx_frames", "commands", "crc_errors", "length_errors", "counter_errors", "unknown_frames",
+                "error_frames", "tx_frames", "tx_errors", "telemetry_sent", "status_sent", "estops",
+                "fault_resets")
+        return {k: getattr(self, k) for k in keys}
+
+
+# ------------------------------------------------------------------- process
+def run_firmware(config, channel: str, rate_hz: float, duration_s: float | None,
+                 interface: str = "socketcan", **sim_kwargs: Any) -> int:
+    import can
+
+    from ewbd.drivers.socketcan import check_interface
+    from ewbd.errors import InterfaceError
+    from ewbd.loop.clock import Deadlines, MonotonicClock
+    proto = get_protocol()
+    filters = None
+    if interface == "socketcan":
+        check_interface(channel, config.can.bitrate)
+        filters = proto.can_filters(DRIVER_NODE)
+    try:
+        bus = can.Bus(interface=interface, channel=channel, can_filters=filters)
+    except (OSError, can.CanError) as exc:
+        raise InterfaceError(f"CAN interface {channel}: cannot open ({exc})") from None
+    if filters is not None and not getattr(bus, "_is_filtered", False):
+        bus.set_filters(None)
+    stop = []
+
+    def on_signal(signum, _frame):
+        stop.append(signum)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    sim = None
+    try:
+        sim = FirmwareSim(config, bus, rate_hz, **sim_kwargs)
+        clock = MonotonicClock()
+        start = clock.now()
+        dl = Deadlines(start, sim.dt_s)
+        end = None if duration_s is None else start + duration_s
+        print(f"ewbd firmware-sim: {channel} ({interface}), {sim.rate_hz:g} Hz, protocol v{sim.protocol_version}, "
+              f"command timeout {sim.command_timeout_s:g} s", file=sys.stderr, flush=True)
+        missed = 0
+        while not stop:
+            clock.sleep_until(dl.deadline_s)
+            now = clock.now()
+            if end is not None and now >= end:
+                break
+            sim.step(now, 1 + missed)
+            missed = dl.advance(clock.now())
+        sim.output_off()
+        c = sim.counters()
+        print("ewbd firmware-sim: stopped (" + ", ".join(f"{k} {v}" for k, v in c.items())
+              + f", overruns {dl.overruns}, skipped {dl.skipped}, faults 0x{sim.faults:x})",
+              file=sys.stderr, flush=True)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        bus.shutdown()
+    return 0
+
+
+def cmd_firmware_sim(args) -> int:
+    from ewbd.config import load_config
+    extra = []
+    if args.rate is not None:
+        if not args.rate > 0:
+            raise ConfigError(f"--rate {args.rate:g}: must be > 0 Hz")
+        extra.append(f"loop.rate_hz={args.rate!r}")
+    if args.duration is not None and args.duration < 0:
+        raise ConfigError(f"--duration {args.duration:g}: must be >= 0 s")
+    config, _ = load_config(args.config, list(args.overrides) + extra)
+    channel = args.channel or config.can.channel or "vcan0"
+    return run_firmware(config, channel, config.loop.rate_hz, args.duration, args.interface)
+
+
+def add_parser(subparsers) -> None:
+    """Register ``firmware-sim`` on the ``ewbd`` command line."""
+    p = subparsers.add_parser("firmware-sim", help="simulated driver firmware on a CAN interface (for vcan tests)",
+                              description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--channel", metavar="IF", help="CAN interface (default: can.channel, else vcan0)")
+    p.add_argument("--rate", type=float, metavar="HZ", help="firmware period rate (default: loop.rate_hz)")
+    p.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key, e.g. can.command_timeout_s=0.1 (repeatable)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGTERM)")
+    p.add_argument("--interface", default="socketcan", choices=("socketcan", "virtual"),
+                   help="python-can interface (default socketcan)")
+    p.set_defaults(func=cmd_firmware_sim)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Standalone entry (``python -m ewbd.firmware_sim``) until the CLI registers it."""
+    parser = argparse.ArgumentParser(prog="ewbd")
+    add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["firmware-sim", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return int(args.func(args) or 0)
+    except EwbdError as exc:
+        print(f"ewbd: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
