@@ -121,6 +121,28 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_protocol(args) -> int:
+    from firmware_protocol.busload import bus_load_report, format_bus_load
+    from firmware_protocol.codec import get_protocol
+    if args.rate is not None and not args.rate > 0:
+        raise _bad(f"--rate {args.rate:g}: must be > 0 Hz")
+    if args.bitrate is not None and not args.bitrate > 0:
+        raise _bad(f"--bitrate {args.bitrate}: must be > 0 bit/s")
+    proto = get_protocol()
+    rate = args.rate or 1000.0
+    bitrate = args.bitrate or proto.bitrate
+    if args.bus_load:
+        report = bus_load_report(rate_hz=rate, bitrate=bitrate)
+        print(json.dumps(report, indent=2) if args.json else format_bus_load(report))
+    else:
+        print(f"protocol version {proto.version}, {proto.bus_type} at {proto.bitrate} bit/s, "
+              f"DBC {proto.dbc_path if hasattr(proto, 'dbc_path') else 'firmware_protocol/ewb.dbc'}")
+        for name in proto.frames:
+            cyc = proto.cycle_time_s(name, rate)
+            print(f"  0x{proto.frame_id(name):03x} {name:<16} " + (f"every {cyc * 1e3:g} ms" if cyc else "on event"))
+    return 0
+
+
 def _log_error(message: str) -> EwbdError:
     from ewbd.errors import LogPathError
     return LogPathError(message)
@@ -162,6 +184,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="FILE.png")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("protocol", help="the CAN protocol (from the DBC): frames, --bus-load")
+    p.add_argument("--bus-load", action="store_true", help="bus load with worst-case bit stuffing")
+    p.add_argument("--rate", type=float, metavar="HZ", help="control rate (default 1000)")
+    p.add_argument("--bitrate", type=int, help="bit/s (default: the DBC's)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_protocol)
 
     p = sub.add_parser("simulate", help="closed loop on the model, simulated clock, no I/O: step metrics")
     _config_args(p)

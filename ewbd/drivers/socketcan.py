@@ -102,9 +102,9 @@ def interface_hint(channel: str, bitrate: int) -> str:
     return f"ip link set {channel} up type can bitrate {bitrate}"
 
 
-def check_interface(channel: str, bitrate: int) -> None:
+def check_interface(channel: str, bitrate: int, sys_class_net: str = "/sys/class/net") -> None:
     """Raise InterfaceError (one line) when ``channel`` is missing or down."""
-    sysdir = f"/sys/class/net/{channel}"
+    sysdir = f"{sys_class_net}/{channel}"
     hint = interface_hint(channel, bitrate)
     if not os.path.isdir(sysdir):
         raise InterfaceError(f"CAN interface {channel} does not exist; create it with: {hint}")
