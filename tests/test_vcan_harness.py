@@ -72,12 +72,13 @@ def test_timeout_raises_and_leaves_nothing_running(vcan_env, monkeypatch):
     monkeypatch.setenv("EWBD_VCAN_BOOT_ALLOWANCE", "1.5")  # guest boots in ~0.5 s
     t0 = time.monotonic()
     with pytest.raises(subprocess.TimeoutExpired):
-        vcan_env.run(["bash", "-c", "sleep 60 & sleep 60"], timeout_s=1)
+        # a marker no other process on a shared machine has
+        vcan_env.run(["bash", "-c", "sleep 60.0731 & sleep 60.0731"], timeout_s=1)
     took = time.monotonic() - t0
     print(f"\n[vcan/{vcan_env.kind}] timeout_s=1 run ended after {took:.3f} s")
     assert took < 15
     ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
-    assert "sleep 60" not in ps
+    assert "sleep 60.0731" not in ps
 
 
 def test_candump_records_cansend(vcan_env):
