@@ -59,6 +59,23 @@ class CanParams(BaseModel):
     command_timeout_s: float = Field(gt=0, description="firmware: no valid command for this long -> output off, fault")
 
 
+class SafetyParams(BaseModel):
+    """Detections that lead to the safe state (0 V, then output disabled), in seconds or counts."""
+
+    model_config = _STRICT
+    max_force_n: float = Field(gt=0)
+    max_current_a: float = Field(gt=0)
+    max_motor_speed_radps: float = Field(gt=0)
+    min_travel_rad: float = Field(description="encoder angle limits of the wedge travel (motor shaft)")
+    max_travel_rad: float
+    e2e_error_limit: int = Field(ge=1, description="CRC/counter errors within e2e_error_window_s that fault")
+    e2e_error_window_s: float = Field(gt=0)
+    plausibility_band_n: float = Field(gt=0, description="|force - force predicted from the encoder| allowed ...")
+    plausibility_band_fraction: float = Field(ge=0, description="... plus this fraction of the force")
+    plausibility_time_s: float = Field(ge=0, description="residual beyond the band for this long faults")
+    max_consecutive_overruns: int = Field(ge=1)
+
+
 class DesignParams(BaseModel):
     model_config = _STRICT
     braking_force_n: float = Field(gt=0)
@@ -76,6 +93,7 @@ class EwbdConfig(BaseModel):
     loop: LoopParams
     logging: LoggingParams
     can: CanParams
+    safety: SafetyParams
     design: DesignParams
 
     @property

@@ -142,8 +142,7 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         epoch_offset_ns = time.time_ns() - int(clock.now() * 1e9)
         stop = threading.Event()
         status_q: queue.Queue = queue.Queue(maxsize=1)
-        stale = None if opts.backend == "sim" else config.can.telemetry_timeout_s
-        runner = LoopRunner(cycle=cycle, safety=Safety(config, stale), clock=clock, rate_hz=config.loop.rate_hz,
+        runner = LoopRunner(cycle=cycle, safety=Safety(config, on_bus=not cls.supports_fast), clock=clock, rate_hz=config.loop.rate_hz,
                             n_ticks=n_ticks(duration, config.loop.rate_hz), sink=sink,
                             epoch_offset_ns=epoch_offset_ns, auto_arm=config.loop.auto_arm, with_plant=with_plant,
                             stop=stop, status=status_q if opts.live else None,
@@ -163,8 +162,9 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         summary["logger"] = {"ticks_logged": stats.ticks_logged, "ticks_dropped": stats.ticks_dropped,
                              "batches_dropped": stats.batches_dropped, "events_logged": stats.events_logged,
                              "bytes_written": stats.bytes_written, "writer_error": stats.writer_error}
-    if rep.final_state == "fault":
-        summary["fault"] = rep.fault_cause
+    summary["faults"] = rep.fault_counts
+    summary["events"] = [{"t_s": t - runner.start_s, "level": lv, "name": n, "message": m} for t, lv, n, m in rep.events
+                         if lv >= WARNING or n == "state"][:200]
     return summary
 
 

@@ -70,7 +70,7 @@ def simulate(config: EwbdConfig, profile: Profile, duration_s: float | None = No
         x = plant.x
         append((t, cycle.setpoint_n, s.force_n, s.current_a, s.encoder_counts, s.encoder_angle_rad,
                 pid.voltage_cmd_v, pid.p_term_v, pid.i_term_v, pid.d_term_v, pid.saturated,
-                x[0], x[1], x[2], x[3], x[4], plant.force_n))
+                x[0], x[1], x[2] - plant.theta_rest_rad, x[3], x[4], plant.force_n))
     cols = np.array(rows, dtype=float).reshape(-1, len(_SIGNALS)).T
     data = dict(zip(_SIGNALS, cols))
     data["encoder_counts"] = data["encoder_counts"].astype(np.int64)

@@ -265,7 +265,7 @@ class FirmwareSim:
                 break
             self._handle(msg, now_s)
         if (self.state is DriverState.ARMED and self.last_cmd_s is not None
-                and now_s - self.last_cmd_s > self.command_timeout_s):
+                and now_s - self.last_cmd_s > self.command_timeout_s + 1e-9):
             self.latch("CmdTimeout")
         self.output_enabled = self.state is DriverState.ARMED and self.cmd_enable and not self.faults
         u = 0.0

@@ -1,16 +1,25 @@
-"""The daemon's driver state machine and the checks that lead to the safe state.
+"""The daemon's driver state machine and the detections that lead to the safe state.
 
 States: ``disarmed`` (at start-up and after any restart), ``armed``, ``fault`` (latched;
-leaving it needs an explicit reset). Safe state: command 0 V, then disable the output.
-With tan(alpha) > mu (refused otherwise at config time) the wedge backs off by itself,
-so an unpowered motor releases the brake.
+leaving it needs an explicit reset, which returns to ``disarmed``). Safe state: command
+0 V, then disable the driver output.
+
+The assumption behind the safe state: with tan(alpha) > mu (either geometry) the wedge
+is not self-locking, so with the motor unpowered the calliper pushes it back and the
+brake releases by itself. Configurations where tan(alpha) <= mu are refused when the
+config is loaded (``SelfLockingError``), so the daemon never arms one.
+
+Every threshold is in seconds or counts (never in periods), from the ``safety`` and
+``can`` sections of the config.
 """
 from __future__ import annotations
 
 import math
+from collections import deque
 from enum import Enum
 
-from ewbd.drivers.base import DriverState, TelemetrySample
+from ewbd.drivers.base import DriverHealth, DriverState, TelemetrySample
+from sim_backend.model import contact_motor_angle_rad, static_force_per_motor_rad
 
 
 class LoopState(str, Enum):
@@ -19,52 +28,141 @@ class LoopState(str, Enum):
     FAULT = "fault"
 
 
+#: detection names: the summary counts faults by these, the README's table lists them
+DETECTIONS = ("telemetry_stale", "heartbeat_stale", "e2e_errors", "driver_fault", "bus", "limit", "non_finite",
+              "plausibility", "overruns", "log_writer", "backend")
+
+
 class Safety:
     """Decides, once per tick between read and update, whether the loop may drive the motor."""
 
-    def __init__(self, config, stale_after_s: float | None):
+    def __init__(self, config, on_bus: bool):
+        s = config.safety
+        self.params = s
+        self.on_bus = on_bus
         self.state = LoopState.DISARMED
         self.fault_cause: str | None = None
-        self.stale_after_s = stale_after_s
+        self.fault_kind: str | None = None
         self.counts: dict[str, int] = {}
+        self.telemetry_timeout_s = config.can.telemetry_timeout_s if on_bus else None
+        self.heartbeat_timeout_s = config.can.heartbeat_timeout_s if on_bus else None
+        self._g = static_force_per_motor_rad(config.plant)
+        self._theta_contact = contact_motor_angle_rad(config.plant)
+        self._gap = config.plant.air_gap_enabled
+        self._e2e_times: deque[float] = deque()
+        self._e2e_seen = 0
+        self._implausible_since: float | None = None
+        self._prev_angle: float | None = None
+        self._prev_time: float | None = None
+        self.consecutive_overruns = 0
 
-    def healthy_for_arming(self, sample: TelemetrySample | None, age_s: float) -> str | None:
+    # ---------------------------------------------------------------- arming
+    def healthy_for_arming(self, sample: TelemetrySample | None, health: DriverHealth) -> str | None:
         """None if the driver may be armed, else why not."""
+        if self.state is LoopState.FAULT:
+            return f"latched fault ({self.fault_cause}): reset first"
         if sample is None:
             return "no telemetry from the driver yet"
         if sample.fault_bits:
             return f"driver reports fault bits 0x{sample.fault_bits:x}"
         if sample.driver_state == DriverState.FAULT:
             return "driver is in fault"
-        if self.stale_after_s is not None and age_s > self.stale_after_s:
-            return f"telemetry is {age_s * 1e3:.1f} ms old"
+        if self.telemetry_timeout_s is not None and health.sample_age_s > self.telemetry_timeout_s:
+            return f"telemetry is {health.sample_age_s * 1e3:.1f} ms old"
+        if self.heartbeat_timeout_s is not None and health.heartbeat_age_s > self.heartbeat_timeout_s:
+            return f"no fresh heartbeat ({health.heartbeat_age_s * 1e3:.1f} ms old)"
+        if health.bus_state not in ("ok", "error-active", "error-warning"):
+            return f"bus is {health.bus_state}"
         return None
 
-    def check(self, sample: TelemetrySample | None, age_s: float, armed: bool) -> str | None:
-        """A fault cause for this tick, or None. Only checked while armed."""
-        if not armed:
-            return None
+    # ---------------------------------------------------------------- detections
+    def check(self, sample: TelemetrySample | None, health: DriverHealth, now_s: float) -> tuple[str, str] | None:
+        """(kind, cause) of a fault detected on this tick, or None. Called every tick while armed."""
+        p = self.params
+        if health.bus_state in ("bus-off", "error-passive", "down"):
+            return "bus", f"CAN bus {health.bus_state}"
+        if self.telemetry_timeout_s is not None and health.sample_age_s > self.telemetry_timeout_s:
+            return "telemetry_stale", (f"telemetry stale: newest valid sample {health.sample_age_s * 1e3:.1f} ms old "
+                                       f"(limit {self.telemetry_timeout_s * 1e3:.1f} ms)")
+        if self.heartbeat_timeout_s is not None and health.heartbeat_age_s > self.heartbeat_timeout_s:
+            return "heartbeat_stale", (f"heartbeat stale: newest status {health.heartbeat_age_s * 1e3:.1f} ms old "
+                                       f"(limit {self.heartbeat_timeout_s * 1e3:.1f} ms)")
+        if self._e2e_seen < 0:  # first check after arming: errors before it do not count
+            self._e2e_seen = health.e2e_errors
+        if health.e2e_errors > self._e2e_seen:
+            for _ in range(min(health.e2e_errors - self._e2e_seen, p.e2e_error_limit)):
+                self._e2e_times.append(now_s)
+            self._e2e_seen = health.e2e_errors
+        while self._e2e_times and now_s - self._e2e_times[0] > p.e2e_error_window_s:
+            self._e2e_times.popleft()
+        if len(self._e2e_times) >= p.e2e_error_limit:
+            return "e2e_errors", (f"{len(self._e2e_times)} CRC/counter errors within {p.e2e_error_window_s:g} s "
+                                  f"(limit {p.e2e_error_limit})")
         if sample is None:
-            return "telemetry missing"
-        if self.stale_after_s is not None and age_s > self.stale_after_s:
-            return f"telemetry stale: newest sample {age_s * 1e3:.1f} ms old (limit {self.stale_after_s * 1e3:.1f} ms)"
-        for name in ("force_n", "current_a", "encoder_angle_rad"):
-            v = getattr(sample, name)
-            if not math.isfinite(v):
-                return f"non-finite {name} = {v}"
-        if sample.fault_bits:
-            return f"driver fault bits 0x{sample.fault_bits:x}"
+            return "telemetry_stale", "no telemetry"
+        f, i, th = sample.force_n, sample.current_a, sample.encoder_angle_rad
+        if not (math.isfinite(f) and math.isfinite(i) and math.isfinite(th)):
+            return "non_finite", f"non-finite sample: force {f} N, current {i} A, encoder angle {th} rad"
+        if sample.fault_bits or sample.driver_state == DriverState.FAULT:
+            return "driver_fault", f"driver fault bits 0x{sample.fault_bits:x} (state {int(sample.driver_state)})"
+        if abs(f) > p.max_force_n:
+            return "limit", f"force {f:.0f} N beyond {p.max_force_n:g} N"
+        if abs(i) > p.max_current_a:
+            return "limit", f"current {i:.2f} A beyond {p.max_current_a:g} A"
+        if not p.min_travel_rad <= th <= p.max_travel_rad:
+            return "limit", f"encoder angle {th:.2f} rad outside the travel [{p.min_travel_rad:g}, {p.max_travel_rad:g}] rad"
+        if self._prev_time is not None and sample.time_s > self._prev_time:
+            w = (th - self._prev_angle) / (sample.time_s - self._prev_time)
+            if abs(w) > p.max_motor_speed_radps:
+                return "limit", f"motor speed {w:.0f} rad/s beyond {p.max_motor_speed_radps:g} rad/s"
+        self._prev_angle, self._prev_time = th, sample.time_s
+        # plausibility: the force the encoder angle implies through the model's static gain
+        expected = self._g * (max(th - self._theta_contact, 0.0) if self._gap else th)
+        residual = f - expected
+        if abs(residual) > p.plausibility_band_n + p.plausibility_band_fraction * abs(expected):
+            if self._implausible_since is None:
+                self._implausible_since = now_s
+            if now_s - self._implausible_since >= p.plausibility_time_s:
+                return "plausibility", (f"force {f:.0f} N inconsistent with the encoder angle {th:.2f} rad "
+                                        f"(model predicts {expected:.0f} N): seized wedge or broken load cell?")
+        else:
+            self._implausible_since = None
         return None
 
-    def latch(self, cause: str) -> None:
+    def check_command(self, voltage_v: float) -> tuple[str, str] | None:
+        if not math.isfinite(voltage_v):
+            return "non_finite", f"non-finite voltage command {voltage_v}"
+        return None
+
+    def overrun(self, missed: int) -> tuple[str, str] | None:
+        self.consecutive_overruns = self.consecutive_overruns + 1 if missed else 0
+        if self.consecutive_overruns >= self.params.max_consecutive_overruns:
+            return "overruns", f"{self.consecutive_overruns} consecutive loop overruns"
+        return None
+
+    # ---------------------------------------------------------------- transitions
+    def latch(self, kind: str, cause: str) -> None:
         self.state = LoopState.FAULT
+        self.fault_kind = kind
         self.fault_cause = cause
-        key = cause.split(":")[0]
-        self.counts[key] = self.counts.get(key, 0) + 1
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+
+    def arm(self) -> None:
+        self.state = LoopState.ARMED
+        self._e2e_times.clear()
+        self._e2e_seen = -1
+        self._implausible_since = None
+        self._prev_time = self._prev_angle = None
+        self.consecutive_overruns = 0
+
+    def disarm(self) -> None:
+        if self.state is LoopState.ARMED:
+            self.state = LoopState.DISARMED
 
     def reset(self) -> bool:
+        """Leave a latched fault (to disarmed). False if there was none."""
         if self.state is LoopState.FAULT:
             self.state = LoopState.DISARMED
-            self.fault_cause = None
+            self.fault_cause = self.fault_kind = None
             return True
         return False

@@ -62,3 +62,23 @@ def zoh(model: ContinuousModel, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     aug[:n, n:] = model.B
     e = expm(aug * dt_s)
     return e[:n, :n], e[:n, n:]
+
+
+def static_force_per_motor_rad(p: PlantParams, mu: float | None = None) -> float:
+    """Clamping force per radian of motor angle at equilibrium, in contact (N/rad).
+
+    From the wedge row of A with v = omega = 0: x_w / theta_m = -A[1,2] / A[1,0]. The screw
+    mode is near 8 kHz, so within the loop's bandwidth force and encoder angle keep this
+    ratio; the plausibility check compares them through it.
+    """
+    m = continuous_model(p, mu=mu)
+    return float(m.C[0, 0] * (-m.A[1, 2] / m.A[1, 0]))
+
+
+def contact_motor_angle_rad(p: PlantParams) -> float:
+    """Motor angle at which the pad touches the disc (0 without the air-gap extension)."""
+    if not p.air_gap_enabled:
+        return 0.0
+    t = math.tan(math.radians(p.alpha_deg))
+    a3 = p.lead_m * p.n_a / (2 * math.pi)
+    return (p.air_gap_m / t) / (a3 * math.cos(p.beta_rad))  # free travel: x_w = a3 cos(beta) theta

@@ -51,6 +51,7 @@ class Plant:
         self.dt_s = float(dt_s)
         self._tan_alpha = math.tan(math.radians(params.alpha_deg))
         self._k_force = params.caliper_stiffness_n_per_m * self._tan_alpha
+        self._a3_a4 = params.lead_m * params.n_a / (2 * math.pi) * math.cos(params.beta_rad)
         self._cache: dict[tuple[float, bool], _Discrete] = {}
         self._mu_varies = params.mu_table is not None
         self._mu = params.mu_at(0.0)
@@ -68,13 +69,20 @@ class Plant:
         return d
 
     def reset(self, state: list[float] | None = None) -> None:
-        """Back to rest (or to a given 5-state vector); time back to zero."""
+        """Back to rest (or to a given 5-state vector); time back to zero.
+
+        With the air gap, x_w is measured from pad contact and starts at -gap/tan(alpha);
+        the motor angle then starts where the screw is unloaded, -gap/(tan(alpha) a3 cos(beta)),
+        and ``theta_rest_rad`` holds that angle so that sensors and the reported state
+        count the motor angle from rest, as an encoder zeroed at power-up does.
+        """
         if state is None:
             x_w = -self.params.air_gap_m / self._tan_alpha if self.params.air_gap_enabled else 0.0
-            state = [x_w, 0.0, 0.0, 0.0, 0.0]
+            state = [x_w, 0.0, x_w / self._a3_a4, 0.0, 0.0]
         if len(state) != 5:
             raise ValueError("plant state has 5 entries: x_w, v_w, theta_m, omega_m, i_m")
         self.x = [float(v) for v in state]
+        self.theta_rest_rad = self.x[2] if self.params.air_gap_enabled else 0.0
         self.steps = 0
 
     @property
@@ -88,7 +96,9 @@ class Plant:
 
     @property
     def state(self) -> PlantState:
-        return PlantState(*self.x, self.force_n)
+        """The true state; theta_m counted from rest."""
+        x = self.x
+        return PlantState(x[0], x[1], x[2] - self.theta_rest_rad, x[3], x[4], self.force_n)
 
     def step(self, voltage_v: float) -> float:
         """Apply ``voltage_v`` for one period; return the clamping force at the end of it."""

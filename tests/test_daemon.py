@@ -62,7 +62,7 @@ class _SlowDriver(ModelDriver):
 def _runner(config, driver, clock, n, sink=None):
     pid = PID(config.controller, config.dt_s)
     driver.open()
-    return LoopRunner(cycle=ControlCycle(driver, pid, step(1000.0).value), safety=Safety(config, None), clock=clock,
+    return LoopRunner(cycle=ControlCycle(driver, pid, step(1000.0).value), safety=Safety(config, on_bus=False), clock=clock,
                       rate_hz=config.loop.rate_hz, n_ticks=n, sink=sink or NullSink(), epoch_offset_ns=0,
                       auto_arm=True, with_plant=True, stop=threading.Event())
 
@@ -113,7 +113,7 @@ def test_fast_loop_equals_the_engine_sample_by_sample():
     driver = ModelDriver(config)
     pid = PID(config.controller, config.dt_s)
     driver.open()
-    runner = LoopRunner(cycle=ControlCycle(driver, pid, prof.value), safety=Safety(config, None), clock=clock,
+    runner = LoopRunner(cycle=ControlCycle(driver, pid, prof.value), safety=Safety(config, on_bus=False), clock=clock,
                         rate_hz=1000.0, n_ticks=n_ticks(prof.duration_s, 1000.0), sink=sink, epoch_offset_ns=0,
                         auto_arm=True, with_plant=True, stop=threading.Event())
     runner.run()

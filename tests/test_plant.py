@@ -128,9 +128,13 @@ def test_air_gap_no_force_before_contact_and_lift_off():
     plant = Plant(p, 1e-3)
     gap_along = p.air_gap_m / math.tan(math.radians(p.alpha_deg))
     assert plant.x[0] == pytest.approx(-gap_along)
-    forces = [plant.step(3.0) for _ in range(40)]
+    assert plant.state.theta_m_rad == 0.0  # counted from rest, where the screw is unloaded
+    forces = [plant.step(6.0) for _ in range(1000)]
     first_contact = next(i for i, f in enumerate(forces) if f > 0)
-    assert first_contact > 3  # the wedge travels ~1.1 mm before the pad touches
+    # the wedge travels ~1.1 mm (~61 rad at the motor) before the pad touches
+    theta_contact = gap_along / (p.lead_m / p.gear_ratio / (2 * math.pi) * math.cos(math.radians(p.alpha_deg)))
+    assert 50 < theta_contact < 70
+    assert first_contact > 100
     assert all(f == 0.0 for f in forces[:first_contact])
     forces = [plant.step(-12.0) for _ in range(300)]
     assert min(forces) == 0.0  # pad lifts off: never a negative clamping force

@@ -70,6 +70,19 @@ can:
   heartbeat_timeout_s: 0.1
   command_timeout_s: 0.02
 
+safety:                          # each detection leads to the safe state: 0 V, then output disabled
+  max_force_n: 15000.0           # load cell reading beyond this (either sign)
+  max_current_a: 30.0            # the driver's current range
+  max_motor_speed_radps: 800.0   # from the encoder (no-load speed at 12 V is ~733 rad/s)
+  min_travel_rad: -20.0          # encoder angle (motor shaft) outside the wedge travel
+  max_travel_rad: 150.0          #   (full force is ~28 rad in contact; the 0.5 mm gap adds ~61 rad)
+  e2e_error_limit: 3             # CRC errors, stale counters or counter jumps within the window
+  e2e_error_window_s: 0.1
+  plausibility_band_n: 500.0     # force vs the force the encoder angle implies through the model
+  plausibility_band_fraction: 0.2
+  plausibility_time_s: 0.02      # residual beyond the band this long: seized wedge, broken load cell
+  max_consecutive_overruns: 10
+
 design:                          # the sizing step of reference section 4
   braking_force_n: 7152.0
   sizing_efficiency: 0.65        # as published for the torque step

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from enum import IntEnum
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 
 class DriverState(IntEnum):
@@ -39,6 +39,15 @@ class TelemetrySample:
 
     def __repr__(self) -> str:
         return ("TelemetrySample(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in self.__slots__) + ")")
+
+
+class DriverHealth(NamedTuple):
+    """What the safety layer needs beyond the sample itself."""
+
+    sample_age_s: float          # age of the newest valid telemetry (inf before the first)
+    heartbeat_age_s: float       # age of the newest valid status frame (0 where there is none to wait for)
+    e2e_errors: int              # cumulative: CRC errors + rejected (stale/replayed) counters + counter jumps
+    bus_state: str               # "ok", "error-warning", "error-passive", "bus-off", "down"
 
 
 class MotorDriver(ABC):
@@ -75,6 +84,10 @@ class MotorDriver(ABC):
     @abstractmethod
     def sample_age_s(self, now_s: float) -> float:
         """Health: age of the newest sample on the loop clock (inf before the first)."""
+
+    def health(self, now_s: float) -> DriverHealth:
+        """Health on the loop clock; backends with a bus override this."""
+        return DriverHealth(self.sample_age_s(now_s), 0.0, 0, "ok")
 
     def plant_state(self) -> tuple[float, ...] | None:
         """The true plant state, where the backend has one (the model); else None."""

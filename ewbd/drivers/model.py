@@ -59,7 +59,7 @@ class ModelDriver(MotorDriver):
             for _ in range(n):
                 plant.step(u)
         x = plant.x
-        r = self.sensors.read(x[2], x[4], plant.force_n)
+        r = self.sensors.read(x[2] - plant.theta_rest_rad, x[4], plant.force_n)
         t = self._t0 + plant.steps * self._dt  # on the loop's clock
         self._last_sample_time = t
         return TelemetrySample(t, r[0], r[1], r[2], r[3],

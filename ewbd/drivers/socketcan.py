@@ -27,12 +27,13 @@ decoded per ``linux/can/error.h`` into counters and ``bus_state``.
 """
 from __future__ import annotations
 
+import errno
 import math
 import os
 import time
 from typing import Any
 
-from ewbd.drivers.base import DriverState, MotorDriver, TelemetrySample, register
+from ewbd.drivers.base import DriverHealth, DriverState, MotorDriver, TelemetrySample, register
 from ewbd.errors import EwbdError, InterfaceError
 from firmware_protocol import (DRIVER_NODE, PC_NODE, CounterStatus, CrcError, EncoderUnwrapper,
                                LengthError, get_protocol)
@@ -150,6 +151,7 @@ class SocketCanDriver(MotorDriver):
         self.tx_errors = 0
         self.last_tx_error: str | None = None
         self.invalid_commands = 0   # non-finite voltages (sent as 0 V)
+        self._net_down = False      # the last send failed with ENETDOWN (interface went down)
         self.last_voltage_v = 0.0
 
     # ------------------------------------------------------------------ state
@@ -320,7 +322,10 @@ class SocketCanDriver(MotorDriver):
         except (self._can.CanError, OSError) as exc:
             self.tx_errors += 1
             self.last_tx_error = f"{name}: {exc}"
+            self._net_down = getattr(exc, "error_code", None) == errno.ENETDOWN or \
+                getattr(exc, "errno", None) == errno.ENETDOWN
             return False
+        self._net_down = False
         self._tx_counters[name] = (counter + 1) & 0x0F
         self.tx_frames += 1
         return True
@@ -378,6 +383,20 @@ class SocketCanDriver(MotorDriver):
     def sample_age_s(self, now_s: float) -> float:
         t = self._tlm_time
         return float("inf") if t is None else max(0.0, now_s - t)
+
+    @property
+    def e2e_errors(self) -> int:
+        """Cumulative: CRC and length errors, rejected (repeated) counters, counter jumps."""
+        return self.crc_errors + self.length_errors + self.counter_repeats + self.counter_jumps
+
+    def health(self, now_s: float) -> DriverHealth:
+        if self.bus is None or self._net_down:
+            state = "down"
+        elif self.bus_state == BUS_ERROR_ACTIVE:
+            state = "ok"
+        else:
+            state = self.bus_state
+        return DriverHealth(self.sample_age_s(now_s), self.heartbeat_age_s(now_s), self.e2e_errors, state)
 
     def heartbeat_age_s(self, now_s: float) -> float:
         """Age of the newest valid DRV_Status on the loop clock (inf before the first)."""

@@ -18,6 +18,7 @@ from ewbd.loop.cycle import ControlCycle
 from ewbd.safety import LoopState, Safety
 
 NAN = float("nan")
+_NO_PLANT = (NAN, NAN, NAN, NAN, NAN, NAN)
 _STATS_CAPACITY = 1 << 20  # per-tick timing kept for percentiles (about 17 min at 1 kHz)
 
 # /ewb/events levels (foxglove.Log)
@@ -55,6 +56,7 @@ class LoopReport:
     fault_cause: str | None = None
     stopped_by: str | None = None
     events: list = field(default_factory=list)
+    fault_counts: dict = field(default_factory=dict)
 
 
 class _Ring:
@@ -79,7 +81,7 @@ class LoopRunner:
     def __init__(self, *, cycle: ControlCycle, safety: Safety, clock, rate_hz: float, n_ticks: int | None,
                  sink, epoch_offset_ns: int, auto_arm: bool, with_plant: bool, stop: threading.Event,
                  status: "queue.Queue | None" = None, status_interval_s: float = 0.25,
-                 stats_capacity: int = _STATS_CAPACITY):
+                 requests: "queue.Queue | None" = None, stats_capacity: int = _STATS_CAPACITY):
         self.cycle = cycle
         self.driver = cycle.driver
         self.pid = cycle.controller
@@ -94,6 +96,7 @@ class LoopRunner:
         self.with_plant = with_plant
         self.stop = stop
         self.status = status
+        self.requests = requests  # (fn(runner, now_s) -> dict, reply(dict)) pairs, bounded, from other threads
         self.status_every = max(1, int(round(status_interval_s * rate_hz)))
         self._lat = _Ring(stats_capacity)
         self._comp = _Ring(stats_capacity)
@@ -108,29 +111,53 @@ class LoopRunner:
         self.sink.log_event(self.epoch_offset_ns + round(t_s * 1e9), level, name, message)
 
     def _safe_state(self) -> None:
-        self.driver.command_voltage(0.0)
-        self.driver.disable()
+        """0 V first, then the output off. Never raises: a dead backend is already safe."""
+        try:
+            self.driver.command_voltage(0.0)
+            self.driver.disable()
+        except Exception as exc:  # noqa: BLE001
+            self.report.events.append((self.clock.now(), ERROR, "safe-state", f"could not command it: {exc}"))
 
-    def _arm(self, t_s: float) -> None:
+    def arm(self, t_s: float) -> str | None:
+        """Arm if the driver is healthy; returns why not otherwise."""
+        why = self.safety.healthy_for_arming(self.cycle.sample, self.driver.health(t_s))
+        if why is not None:
+            return why
         self.pid.reset()  # from rest: the previous error is zero
         self.driver.enable()
-        self.safety.state = LoopState.ARMED
+        self.safety.arm()
         self.event(t_s, INFO, "state", "armed")
+        return None
 
-    def _fault(self, t_s: float, cause: str) -> None:
+    def disarm(self, t_s: float, why: str) -> None:
+        if self.safety.state is LoopState.ARMED:
+            self._safe_state()
+            self.safety.disarm()
+            self.event(t_s, INFO, "state", f"disarmed: {why}")
+
+    def reset_fault(self, t_s: float) -> bool:
+        if self.safety.reset():
+            self.event(t_s, INFO, "state", "disarmed: fault reset")
+            return True
+        return False
+
+    def _fault(self, t_s: float, kind: str, cause: str) -> None:
         self._safe_state()
-        self.safety.latch(cause)
-        self.event(t_s, ERROR, "fault", cause)
+        self.safety.latch(kind, cause)
+        self.event(t_s, ERROR, "fault", f"{kind}: {cause}")
 
     def run(self) -> LoopReport:
         clock, cycle, driver, pid, safety, sink = self.clock, self.cycle, self.driver, self.pid, self.safety, self.sink
         period, offset, with_plant = self.period_s, self.epoch_offset_ns, self.with_plant
         perf = time.perf_counter
         lat_add, comp_add, read_add = self._lat.add, self._comp.add, self._read.add
+        ARMED = LoopState.ARMED
         start = clock.now()
+        self.start_s = start
         dl = Deadlines(start, period)
         rep = self.report
         n_ticks = self.n_ticks
+        requests = self.requests
         max_late = 0.0
         self.event(start, INFO, "state", "disarmed: loop started")
         while not self.stop.is_set():
@@ -141,43 +168,53 @@ class LoopRunner:
             clock.sleep_until(deadline)
             wake = clock.now()
             late_us = (wake - deadline) * 1e6
+            if requests is not None and not requests.empty():
+                self._serve_requests(wake)
             t0 = perf()
-            s = cycle.read(wake)
+            try:
+                s = cycle.read(wake)
+                health = driver.health(wake)
+            except Exception as exc:  # noqa: BLE001  the backend is gone: safe state, end of run
+                self._fault(wake, "backend", f"driver read failed: {exc}")
+                break
             t1 = perf()
-            state = safety.state
-            age = driver.sample_age_s(wake)
-            if state is LoopState.ARMED:
-                cause = safety.check(s, age, True)
-                if cause is not None:
-                    self._fault(wake, cause)
-                    state = safety.state
-            elif state is LoopState.DISARMED and self.auto_arm and safety.healthy_for_arming(s, age) is None:
-                self._arm(wake)
-                state = safety.state
-            if state is LoopState.ARMED:
-                u = cycle.update(deadline - start)
-                cycle.write(u)
-            else:
-                cycle.setpoint_n = cycle.setpoint_at(deadline - start)
-                pid.reset()
-                u = 0.0
-                driver.command_voltage(0.0)
+            if safety.state is ARMED:
+                fault = safety.check(s, health, wake)
+                if fault is not None:
+                    self._fault(wake, *fault)
+            elif self.auto_arm and safety.state is LoopState.DISARMED:
+                self.arm(wake)
+            armed = safety.state is ARMED
+            try:
+                if armed:
+                    u = cycle.update(deadline - start)
+                    fault = safety.check_command(u)
+                    if fault is not None:
+                        self._fault(wake, *fault)
+                        armed, u = False, 0.0
+                    else:
+                        cycle.write(u)
+                else:
+                    cycle.setpoint_n = cycle.setpoint_at(deadline - start)
+                    pid.reset()
+                    u = 0.0
+                    driver.command_voltage(0.0)
+            except Exception as exc:  # noqa: BLE001
+                self._fault(wake, "backend", f"driver write failed: {exc}")
+                break
             t2 = perf()
             if self.test_stall_s:
                 time.sleep(self.test_stall_s)
                 self.test_stall_s = 0.0
             compute_us = (t2 - t0) * 1e6
-            log_ns = offset + round(deadline * 1e9)
             x = driver.plant_state() if with_plant else None
             if s is not None:
                 r = cycle.setpoint_n
-                sink.log_tick((k, log_ns, offset + round(s.time_s * 1e9), s.current_a, s.encoder_counts,
-                               s.encoder_angle_rad, s.force_n, r, r - s.force_n, u,
-                               pid.p_term_v if state is LoopState.ARMED else 0.0,
-                               pid.i_term_v if state is LoopState.ARMED else 0.0,
-                               pid.d_term_v if state is LoopState.ARMED else 0.0,
-                               pid.saturated and state is LoopState.ARMED, late_us, compute_us, dl.overruns)
-                              + (tuple(x) if x is not None else (NAN, NAN, NAN, NAN, NAN, NAN)))
+                sink.log_tick((k, offset + round(deadline * 1e9), offset + round(s.time_s * 1e9), s.current_a,
+                               s.encoder_counts, s.encoder_angle_rad, s.force_n, r, r - s.force_n, u,
+                               pid.p_term_v if armed else 0.0, pid.i_term_v if armed else 0.0,
+                               pid.d_term_v if armed else 0.0, pid.saturated and armed, late_us, compute_us,
+                               dl.overruns) + (tuple(x) if x is not None else _NO_PLANT))
             lat_add(late_us)
             comp_add(compute_us)
             read_add((t1 - t0) * 1e6)
@@ -185,12 +222,17 @@ class LoopRunner:
                 max_late = late_us
             self.tick_count = k + 1
             if self.status is not None and k % self.status_every == 0:
-                self._post_status(k, late_us, dl.overruns, r if s is not None else cycle.setpoint_n, s)
+                self._post_status(k, late_us, dl.overruns, cycle.setpoint_n, s)
             missed = dl.advance(clock.now())
             if missed:
                 self.event(clock.now(), WARNING, "overrun", f"tick {k} overran: skipped {missed} period(s)")
-            if sink.writer_error is not None and safety.state is not LoopState.FAULT:
-                self._fault(clock.now(), f"log writer failed: {sink.writer_error}")
+            if armed:
+                fault = safety.overrun(missed)
+                if fault is not None:
+                    self._fault(clock.now(), *fault)
+            if sink.writer_error is not None:
+                if safety.state is not LoopState.FAULT:
+                    self._fault(clock.now(), "log_writer", f"log writer failed: {sink.writer_error}")
                 break
         self._safe_state()
         rep.ticks = self.tick_count
@@ -202,7 +244,21 @@ class LoopRunner:
         rep.max_lateness_us = max_late
         rep.final_state = safety.state.value
         rep.fault_cause = safety.fault_cause
+        rep.fault_counts = dict(safety.counts)
         return rep
+
+    def _serve_requests(self, now_s: float) -> None:
+        """Control requests from other threads, applied between ticks (never blocks)."""
+        while True:
+            try:
+                fn, reply = self.requests.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                result = fn(self, now_s)
+            except Exception as exc:  # noqa: BLE001  a bad request must not end the loop
+                result = {"ok": False, "error": str(exc)}
+            reply(result)
 
     def _post_status(self, k, late_us, overruns, setpoint, s) -> None:
         snap = {"tick": k, "t_s": k * self.period_s, "lateness_us": late_us, "overruns": overruns,

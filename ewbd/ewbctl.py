@@ -1,0 +1,206 @@
+"""``ewbctl``: talk to ``ewbd serve`` over its control socket.
+
+    ewbctl [--socket PATH] [--json] [--timeout S] COMMAND ...
+    commands: status | arm | disarm | reset | stop | setpoint N | run PROFILE | log rotate | set KEY VALUE
+
+PROFILE is ``step:FORCE_N[@T_S]``, ``programme``, or a YAML file that ewbctl reads itself
+and sends as ``{"points": ...}`` (the daemon never opens a client's path).
+
+Exit status: 0 ok, 1 the daemon refused (error reply), 2 usage, file or connection error.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import sys
+from pathlib import Path
+
+from ewbd.service import DEFAULT_SOCKET
+
+__all__ = ["ClientError", "ControlClient", "main", "request"]
+
+MAX_REPLY_BYTES = 16 << 20
+
+
+class ClientError(Exception):
+    """Cannot talk to the daemon (connect, send, receive); ``str()`` is the one-line message."""
+
+
+def _hint(exc: OSError) -> str:
+    if isinstance(exc, (FileNotFoundError, ConnectionRefusedError)):
+        return " (is ewbd serve running?)"
+    if isinstance(exc, PermissionError):
+        return " (are you in the socket's group?)"
+    return ""
+
+
+class ControlClient:
+    """One connection; ``call(req)`` sends one request line and returns the reply object."""
+
+    def __init__(self, path: str, timeout_s: float = 5.0):
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.settimeout(timeout_s)
+        try:
+            self.sock.connect(path)
+        except OSError as exc:
+            self.sock.close()
+            raise ClientError(f"cannot connect to {path}: {exc.strerror or exc}{_hint(exc)}") from None
+        self._buf = bytearray()
+
+    def send(self, req: dict) -> None:
+        try:
+            self.sock.sendall((json.dumps(req, allow_nan=False) + "\n").encode())
+        except (OSError, ValueError) as exc:
+            raise ClientError(f"{self.path}: cannot send: {getattr(exc, 'strerror', None) or exc}") from None
+
+    def recv(self) -> dict:
+        while b"\n" not in self._buf:
+            try:
+                data = self.sock.recv(65536)
+            except socket.timeout:
+                raise ClientError(f"{self.path}: no reply (timed out)") from None
+            except OSError as exc:
+                raise ClientError(f"{self.path}: cannot receive: {exc.strerror or exc}") from None
+            if not data:
+                raise ClientError(f"{self.path}: the daemon closed the connection without a reply")
+            self._buf += data
+            if len(self._buf) > MAX_REPLY_BYTES:
+                raise ClientError(f"{self.path}: reply too long")
+        nl = self._buf.index(b"\n")
+        line = bytes(self._buf[:nl])
+        del self._buf[: nl + 1]
+        try:
+            rep = json.loads(line)
+        except ValueError:
+            raise ClientError(f"{self.path}: reply is not JSON: {line[:80]!r}") from None
+        if not isinstance(rep, dict):
+            raise ClientError(f"{self.path}: reply is not a JSON object")
+        return rep
+
+    def call(self, req: dict) -> dict:
+        self.send(req)
+        return self.recv()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> "ControlClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def request(path: str, req: dict, timeout_s: float = 5.0) -> dict:
+    """One request on a fresh connection; the reply object. Raises ClientError."""
+    with ControlClient(path, timeout_s) as c:
+        return c.call(req)
+
+
+def profile_arg(spec: str) -> object:
+    """A built-in spec as is; a YAML file read here and sent as {"points": ..., "name": ...}."""
+    if spec == "programme" or spec.startswith("step:"):
+        return spec
+    from ewbd.config import parse_yaml
+    from ewbd.errors import EwbdError
+    from ewbd.profiles import table_from_data
+    try:
+        text = Path(spec).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ClientError(f"profile file {spec}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    try:
+        data = parse_yaml(text, spec)
+        table_from_data(data, spec)  # the same check as the daemon's, with the file's name
+    except EwbdError as exc:
+        raise ClientError(str(exc)) from None
+    points = data["points"] if isinstance(data, dict) else data
+    return {"points": points, "name": Path(spec).name}
+
+
+def build_request(args) -> dict:
+    c = args.command
+    if c == "setpoint":
+        return {"cmd": "setpoint", "value": args.value}
+    if c == "run":
+        return {"cmd": "run", "profile": profile_arg(args.profile)}
+    if c == "log":
+        return {"cmd": "log_rotate"}
+    if c == "set":
+        return {"cmd": "set", "key": args.key, "value": args.value}
+    return {"cmd": c}
+
+
+def _flatten(d: dict, prefix: str = ""):
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            yield from _flatten(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def format_reply(req: dict, rep: dict) -> str:
+    body = {k: v for k, v in rep.items() if k not in ("ok", "id")}
+    msg = body.pop("message", None)
+    lines = [str(msg) if msg else f"{req['cmd'].replace('_', ' ')}: ok"]
+    width = max((len(k) for k, _ in _flatten(body)), default=0)
+    for k, v in _flatten(body):
+        if isinstance(v, float):
+            v = f"{v:g}"
+        elif isinstance(v, (list, dict)) or v is None:
+            v = json.dumps(v)
+        lines.append(f"  {k:<{width}}  {v}")
+    return "\n".join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ewbctl", description="Control a running `ewbd serve` over its socket.")
+    p.add_argument("--socket", metavar="PATH", default=os.environ.get("EWBD_SOCKET") or DEFAULT_SOCKET,
+                   help=f"control socket (default: $EWBD_SOCKET or {DEFAULT_SOCKET})")
+    p.add_argument("--json", action="store_true", help="print the raw JSON reply")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="reply timeout in seconds (default 5)")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sub.add_parser("status", help="state, setpoint, force, loop figures")
+    sub.add_parser("arm", help="arm (the loop checks the driver is healthy)")
+    sub.add_parser("disarm", help="to the safe state: 0 V, output disabled")
+    sub.add_parser("reset", help="clear a latched fault (disarmed afterwards)")
+    sub.add_parser("stop", help="stop the running profile (setpoint to 0 N)")
+    s = sub.add_parser("setpoint", help="hold a constant force setpoint")
+    s.add_argument("value", type=float, metavar="N", help="force in N")
+    r = sub.add_parser("run", help="run a profile")
+    r.add_argument("profile", metavar="PROFILE", help="step:FORCE_N[@T_S], programme, or a YAML table file")
+    lg = sub.add_parser("log", help="log rotate: close the current log file and start a new one")
+    lg.add_argument("action", choices=["rotate"])
+    st = sub.add_parser("set", help="change a run-time value within its configured bounds")
+    st.add_argument("key", help="e.g. controller.kp")
+    st.add_argument("value", type=float)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _parser()
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2)
+        return int(exc.code or 0)
+    try:
+        req = build_request(args)
+        rep = request(args.socket, req, args.timeout)
+    except ClientError as exc:
+        print(f"ewbctl: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(rep))
+    elif rep.get("ok") is True:
+        print(format_reply(req, rep))
+    if rep.get("ok") is not True:
+        if not args.json:
+            print(f"ewbctl: {req['cmd'].replace('_', ' ')}: {rep.get('error', 'refused')}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
