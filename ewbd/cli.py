@@ -192,6 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_protocol)
 
+    from ewbd import firmware_sim
+    firmware_sim.add_parser(sub)
+
     p = sub.add_parser("simulate", help="closed loop on the model, simulated clock, no I/O: step metrics")
     _config_args(p)
     p.add_argument("--profile", default="programme", metavar="SPEC",
