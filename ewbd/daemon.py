@@ -142,7 +142,7 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         epoch_offset_ns = time.time_ns() - int(clock.now() * 1e9)
         stop = threading.Event()
         status_q: queue.Queue = queue.Queue(maxsize=1)
-        runner = LoopRunner(cycle=cycle, safety=Safety(config, on_bus=not cls.supports_fast), clock=clock, rate_hz=config.loop.rate_hz,
+        runner = LoopRunner(cycle=cycle, safety=Safety(config, on_bus=cls.on_bus), clock=clock, rate_hz=config.loop.rate_hz,
                             n_ticks=n_ticks(duration, config.loop.rate_hz), sink=sink,
                             epoch_offset_ns=epoch_offset_ns, auto_arm=config.loop.auto_arm, with_plant=with_plant,
                             stop=stop, status=status_q if opts.live else None,

@@ -155,6 +155,16 @@ def format_reply(req: dict, rep: dict) -> str:
     return "\n".join(lines)
 
 
+def _finite(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if x != x or x in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return x
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ewbctl", description="Control a running `ewbd serve` over its socket.")
     p.add_argument("--socket", metavar="PATH", default=os.environ.get("EWBD_SOCKET") or DEFAULT_SOCKET,
@@ -168,14 +178,14 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("reset", help="clear a latched fault (disarmed afterwards)")
     sub.add_parser("stop", help="stop the running profile (setpoint to 0 N)")
     s = sub.add_parser("setpoint", help="hold a constant force setpoint")
-    s.add_argument("value", type=float, metavar="N", help="force in N")
+    s.add_argument("value", type=_finite, metavar="N", help="force in N")
     r = sub.add_parser("run", help="run a profile")
     r.add_argument("profile", metavar="PROFILE", help="step:FORCE_N[@T_S], programme, or a YAML table file")
     lg = sub.add_parser("log", help="log rotate: close the current log file and start a new one")
     lg.add_argument("action", choices=["rotate"])
     st = sub.add_parser("set", help="change a run-time value within its configured bounds")
     st.add_argument("key", help="e.g. controller.kp")
-    st.add_argument("value", type=float)
+    st.add_argument("value", type=_finite)
     return p
 
 

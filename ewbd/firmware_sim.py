@@ -239,7 +239,7 @@ class FirmwareSim:
     def send_telemetry(self) -> None:
         plant = self.plant
         x = plant.x
-        cur, counts, _angle, force = self.sensors.read(x[2], x[4], plant.force_n)
+        cur, counts, _angle, force = self.sensors.read(x[2] - plant.theta_rest_rad, x[4], plant.force_n)
         lo, hi = self._i_lim
         cur = lo if cur < lo else hi if cur > hi else cur
         lo, hi = self._f_lim

@@ -56,6 +56,8 @@ class MotorDriver(ABC):
     name: ClassVar[str]
     #: whether the backend has a simulated clock (then ``--fast`` is possible)
     supports_fast: ClassVar[bool] = False
+    #: whether telemetry arrives over a bus (then staleness and heartbeat are supervised)
+    on_bus: ClassVar[bool] = True
 
     @abstractmethod
     def open(self) -> None:

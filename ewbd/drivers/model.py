@@ -15,6 +15,7 @@ from sim_backend.sensors import Sensors
 class ModelDriver(MotorDriver):
     name = "sim"
     supports_fast = True
+    on_bus = False
 
     def __init__(self, config, **_ignored):
         self.config = config

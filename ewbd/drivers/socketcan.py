@@ -163,6 +163,7 @@ class SocketCanDriver(MotorDriver):
         self._tlm_time = None          # loop-clock time of the newest valid telemetry
         self._tlm_signals = None       # its decoded signals, turned into a sample lazily
         self._tlm_counts = 0
+        self.telemetry_counter: int | None = None   # alive counter of the newest valid telemetry
         # newest status (heartbeat)
         self.status: dict | None = None
         self.status_time_s: float | None = None
@@ -330,6 +331,11 @@ class SocketCanDriver(MotorDriver):
         self.tx_frames += 1
         return True
 
+    @property
+    def command_counter(self) -> int:
+        """Alive counter of the PC_DriverCmd sent last (for logging)."""
+        return (self._tx_counters["PC_DriverCmd"] - 1) & 0x0F
+
     def _send_cmd(self, voltage_v: float) -> bool:
         v = float(voltage_v)
         if not math.isfinite(v):
@@ -398,6 +404,10 @@ class SocketCanDriver(MotorDriver):
             state = self.bus_state
         return DriverHealth(self.sample_age_s(now_s), self.heartbeat_age_s(now_s), self.e2e_errors, state)
 
+    def loop_time(self, kernel_timestamp: float) -> float:
+        """A frame's kernel receive time (CLOCK_REALTIME) on the loop's clock (monotonic)."""
+        return kernel_timestamp - self._clock_offset
+
     def heartbeat_age_s(self, now_s: float) -> float:
         """Age of the newest valid DRV_Status on the loop clock (inf before the first)."""
         t = self.status_time_s
@@ -429,13 +439,14 @@ class SocketCanDriver(MotorDriver):
         if st is CounterStatus.JUMP:
             self.counter_jumps += 1
             self.lost_frames += res.lost
-        t = msg.timestamp - self._clock_offset
+        t = self.loop_time(msg.timestamp)
         sig = frame.signals
         if fid == self._tlm_id:
             self.telemetry_frames += 1
             self._tlm_counts = self._unwrap.update(sig["Tlm_EncoderCounts"])
             self._tlm_signals = sig
             self._tlm_time = t
+            self.telemetry_counter = frame.counter
             self.driver_state = DriverState(sig["Tlm_DriverState"])
             self.output_enabled = bool(sig["Tlm_OutputEnabled"])
         elif fid == self._sts_id:

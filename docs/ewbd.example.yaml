@@ -1,0 +1,43 @@
+# /etc/ewbd/ewbd.yaml: the config of `ewbd serve` (systemd/ewbd.service).
+# Merged over ewbd/defaults/ewbd.yaml: list only what differs from the reference build.
+# Unknown keys are rejected. Check a file with `ewbd design --config /etc/ewbd/ewbd.yaml`.
+
+loop:
+  rate_hz: 1000.0
+  auto_arm: false                # `ewbd serve` never arms by itself anyway: `ewbctl arm`
+  status_interval_s: 0.25        # also the period of the STATUS= line in `systemctl status ewbd`
+  realtime:                      # allowed by the unit: LimitRTPRIO=90, LimitMEMLOCK=infinity, CAP_SYS_NICE/IPC_LOCK
+    sched_fifo_priority: 80      # the loop thread only (the control socket thread stays SCHED_OTHER)
+    cpu_affinity: [1]            # an isolated CPU if the rig has one (isolcpus=1 / nohz_full=1)
+    mlockall: true
+    gc: freeze
+
+logging:
+  directory: /var/log/ewbd       # LogsDirectory=ewbd: the only writable place besides /var/lib/ewbd and /run/ewbd
+  batch_ticks: 100
+  max_queued_batches: 64
+
+can:
+  channel: can0                  # systemd/network/80-can0.network brings it up at 1 Mbit/s
+  bitrate: 1000000
+
+# Keys the service mode needs that the schema does not have yet (proposed `service:`
+# section; uncomment once ewbd/config.py knows it):
+# service:
+#   socket: /run/ewbd/control.sock   # RuntimeDirectory=ewbd
+#   socket_mode: 0o660
+#   socket_group: null               # null: the service's own group (Group=ewbd in the unit)
+#   max_clients: 64
+#   client_timeout_s: 10.0
+#   min_setpoint_n: 0.0
+#   max_setpoint_n: 10217.0          # setpoint/profile forces outside are refused
+#   max_profile_points: 100000
+#   max_profile_duration_s: 3600.0
+#   settable:                        # `ewbctl set KEY VALUE`, within [min, max]
+#     controller.kp: [0.0, 1.0e-3]
+#     controller.ki: [0.0, 2.0e-3]
+#     controller.kd: [0.0, 1.0e-4]
+#   log_rotate_minutes: 60           # a new MCAP every hour ...
+#   log_rotate_mb: 512               # ... or at this size, whichever first
+#   log_keep_days: 30                # older MCAP files in logging.directory are deleted
+#   log_keep_gb: 20                  # ... and the oldest while the total exceeds this
