@@ -21,23 +21,17 @@ can:
   channel: can0                  # systemd/network/80-can0.network brings it up at 1 Mbit/s
   bitrate: 1000000
 
-# Keys the service mode needs that the schema does not have yet (proposed `service:`
-# section; uncomment once ewbd/config.py knows it):
-# service:
-#   socket: /run/ewbd/control.sock   # RuntimeDirectory=ewbd
-#   socket_mode: 0o660
-#   socket_group: null               # null: the service's own group (Group=ewbd in the unit)
-#   max_clients: 64
-#   client_timeout_s: 10.0
-#   min_setpoint_n: 0.0
-#   max_setpoint_n: 10217.0          # setpoint/profile forces outside are refused
-#   max_profile_points: 100000
-#   max_profile_duration_s: 3600.0
-#   settable:                        # `ewbctl set KEY VALUE`, within [min, max]
-#     controller.kp: [0.0, 1.0e-3]
-#     controller.ki: [0.0, 2.0e-3]
-#     controller.kd: [0.0, 1.0e-4]
-#   log_rotate_minutes: 60           # a new MCAP every hour ...
-#   log_rotate_mb: 512               # ... or at this size, whichever first
-#   log_keep_days: 30                # older MCAP files in logging.directory are deleted
-#   log_keep_gb: 20                  # ... and the oldest while the total exceeds this
+service:
+  backend: socketcan             # the driver board on can.channel
+  socket: /run/ewbd/control.sock # RuntimeDirectory=ewbd
+  socket_mode: "0660"
+  socket_group: null             # null: the service's own group (Group=ewbd in the unit)
+  max_setpoint_n: 10217.0        # setpoint/profile forces outside are refused
+  settable:                      # `ewbctl set KEY VALUE`, within [min, max]
+    controller.kp: [0.0, 1.0e-3]
+    controller.ki: [0.0, 2.0e-3]
+    controller.kd: [0.0, 1.0e-4]
+  log_rotate_minutes: 60         # a new MCAP every hour ...
+  log_rotate_mb: 512             # ... or at this size, whichever first
+  log_keep_days: 30              # older MCAP files in logging.directory are deleted
+  log_keep_gb: 20                # ... and the oldest while the total exceeds this

@@ -121,6 +121,19 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    from ewbd.service import DEFAULT_CONFIG
+    from ewbd.service.serve import Service
+    if args.config is None:
+        args.config = DEFAULT_CONFIG
+    config, raw = _load(args)
+    svc = Service(config, raw, args.backend or config.service.backend, args.channel, args.config)
+    result = svc.serve()
+    print(f"ewbd serve: stopped ({result['stopped_by'] or 'end'}), state {result['final_state']}, "
+          f"{result['ticks']} ticks, last log {result['log']}", file=sys.stderr)
+    return 0 if result["final_state"] != "fault" and not result["writer_error"] else 1
+
+
 def cmd_protocol(args) -> int:
     from firmware_protocol.busload import bus_load_report, format_bus_load
     from firmware_protocol.codec import get_protocol
@@ -178,6 +191,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast", action="store_true", help="simulated clock, as fast as possible (model backend only)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("serve", help="service mode (systemd): loop until stopped, driven through ewbctl")
+    _config_args(p)
+    p.add_argument("--backend", help="overrides service.backend")
+    p.add_argument("--channel", help="CAN interface (default: can.channel, else can0/vcan0)")
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("report", help="step metrics of a logged run; --plot draws it")
     p.add_argument("log", metavar="LOG.mcap")

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, conlist, model_validator
 
 from ewbd.controller import ControllerParams
 from ewbd.errors import ConfigError, SelfLockingError
@@ -76,6 +76,48 @@ class SafetyParams(BaseModel):
     max_consecutive_overruns: int = Field(ge=1)
 
 
+SETTABLE_KEYS = ("controller.kp", "controller.ki", "controller.kd", "controller.tf",
+                 "controller.output_min_v", "controller.output_max_v", "controller.setpoint_weight")
+
+
+class ServiceParams(BaseModel):
+    """`ewbd serve`: control socket, request bounds, log rotation and retention."""
+
+    model_config = _STRICT
+    backend: str = Field(description="backend of `ewbd serve` (sim, socketcan, vcan); --backend overrides")
+    socket: str
+    socket_mode: str = Field(pattern=r"^0?[0-7]{3}$", description="octal, e.g. '0660'")
+    socket_group: str | None
+    max_clients: int = Field(ge=1)
+    client_timeout_s: float = Field(gt=0)
+    request_timeout_s: float = Field(gt=0, description="how long a request waits for the loop to apply it")
+    min_setpoint_n: float
+    max_setpoint_n: float
+    max_profile_points: int = Field(ge=2)
+    max_profile_duration_s: float = Field(gt=0)
+    settable: dict[str, conlist(float, min_length=2, max_length=2)] = Field(
+        description="runtime-changeable keys (`ewbctl set KEY VALUE`) and their [min, max]")
+    log_rotate_minutes: float = Field(gt=0)
+    log_rotate_mb: float = Field(gt=0)
+    log_keep_days: float = Field(gt=0)
+    log_keep_gb: float = Field(gt=0)
+
+    @property
+    def socket_mode_bits(self) -> int:
+        return int(self.socket_mode, 8)
+
+    @model_validator(mode="after")
+    def _check(self) -> "ServiceParams":
+        if self.min_setpoint_n > self.max_setpoint_n:
+            raise ValueError("min_setpoint_n must not exceed max_setpoint_n")
+        for key, (lo, hi) in self.settable.items():
+            if key not in SETTABLE_KEYS:
+                raise ValueError(f"settable: {key!r} cannot change while running (allowed: {', '.join(SETTABLE_KEYS)})")
+            if lo > hi:
+                raise ValueError(f"settable: {key}: min above max")
+        return self
+
+
 class DesignParams(BaseModel):
     model_config = _STRICT
     braking_force_n: float = Field(gt=0)
@@ -94,6 +136,7 @@ class EwbdConfig(BaseModel):
     logging: LoggingParams
     can: CanParams
     safety: SafetyParams
+    service: ServiceParams
     design: DesignParams
 
     @property

@@ -99,6 +99,14 @@ class PID:
         self._kt = dt_s / params.tracking_time() if self._aw == "back_calculation" else 0.0
         self.reset()
 
+    def retune(self, params: ControllerParams) -> None:
+        """New gains/limits while running: coefficients recomputed, the memories (integral,
+        filter, previous inputs) kept, so the output moves on from where it is."""
+        fresh = PID(params, self.dt_s)
+        for name in ("bi0", "bi1", "bd0", "bd1", "ad1", "_kp", "_b", "_c", "_umin", "_umax", "_aw", "_kt"):
+            setattr(self, name, getattr(fresh, name))
+        self.params = params
+
     def coefficients(self) -> dict[str, float]:
         return {"kp": self._kp, "bi0": self.bi0, "bi1": self.bi1, "bd0": self.bd0, "bd1": self.bd1,
                 "ad1": self.ad1, "dt_s": self.dt_s, "setpoint_weight": self._b, "derivative_weight": self._c}

@@ -98,13 +98,59 @@ class _StatusLine(threading.Thread):
         self.stream.write("\n")
 
 
+def open_backend(config: EwbdConfig, backend: str, channel: str | None, fast: bool):
+    """The driver, opened: raises before anything else starts (missing interface, no heartbeat...)."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend {backend}: unknown (available: {', '.join(sorted(BACKENDS))})")
+    cls = BACKENDS[backend]
+    if fast and not cls.supports_fast:
+        raise ConfigError(f"--fast needs a backend with a simulated clock (sim), not {backend}")
+    driver = cls(config, channel=channel)
+    driver.open()
+    return driver
+
+
+def new_logger(path: Path, config: EwbdConfig, raw_config: dict, pid: PID, driver, *, blocking: bool,
+               config_file: str | None, run_info: dict[str, str]):
+    """An MCAP logger (not yet started) with the run's metadata and config attachments."""
+    from ewbd.mcaplog.writer import McapLogger
+    effective = yaml.safe_dump(raw_config, sort_keys=False)
+    meta = {"config": {"yaml": effective, **run_info}, "versions": _versions(),
+            "controller": {k: repr(v) for k, v in pid.coefficients().items()}}
+    attachments = [("effective-config.yaml", "application/yaml", effective.encode())]
+    if config_file:
+        attachments.append((Path(config_file).name, "application/yaml", Path(config_file).read_bytes()))
+    return McapLogger(path, metadata=meta, attachments=attachments, with_plant=driver.plant_state() is not None,
+                      blocking=blocking, batch_ticks=config.logging.batch_ticks,
+                      max_queued_batches=config.logging.max_queued_batches)
+
+
+def make_runner(config: EwbdConfig, driver, pid: PID, setpoint_at, *, fast: bool, n_ticks: int | None, sink,
+                auto_arm: bool, live: bool, requests: "queue.Queue | None" = None) -> LoopRunner:
+    clock = SimulatedClock() if fast else MonotonicClock()
+    # log_time = epoch at start + loop-clock time since start: never jumps
+    epoch_offset_ns = time.time_ns() - int(clock.now() * 1e9)
+    return LoopRunner(cycle=ControlCycle(driver, pid, setpoint_at), safety=Safety(config, on_bus=driver.on_bus),
+                      clock=clock, rate_hz=config.loop.rate_hz, n_ticks=n_ticks, sink=sink,
+                      epoch_offset_ns=epoch_offset_ns, auto_arm=auto_arm, with_plant=driver.plant_state() is not None,
+                      stop=threading.Event(), status=queue.Queue(maxsize=1) if live else None,
+                      status_interval_s=config.loop.status_interval_s, requests=requests)
+
+
+def safe_close(driver, sink) -> object:
+    """Safe state on the driver, then close it and the log (whatever failed before)."""
+    try:
+        driver.command_voltage(0.0)
+        driver.disable()
+    except Exception:  # noqa: BLE001  a dead backend is already safe
+        pass
+    finally:
+        driver.close()
+    return sink.close() if hasattr(sink, "close") else None
+
+
 def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
-    """Run the daemon; returns the summary. Raises RunFaulted when the run ended in a fault."""
-    if opts.backend not in BACKENDS:
-        raise ConfigError(f"--backend {opts.backend}: unknown (available: {', '.join(sorted(BACKENDS))})")
-    cls = BACKENDS[opts.backend]
-    if opts.fast and not cls.supports_fast:
-        raise ConfigError(f"--fast needs a backend with a simulated clock (sim), not {opts.backend}")
+    """Run the daemon; returns the summary (its loop.final_state tells whether it ended in a fault)."""
     if opts.duration_s is not None and not opts.duration_s >= 0:
         raise ConfigError(f"--duration {opts.duration_s}: must be >= 0 s")
     if opts.log_path is not None:
@@ -112,69 +158,44 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
     profile = opts.profile
     duration = profile.duration_s if opts.duration_s is None else opts.duration_s
     warnings = list(config.plant.warnings())
-
-    driver = cls(config, channel=opts.channel)
-    driver.open()  # may raise InterfaceError etc.: nothing else has started
+    driver = open_backend(config, opts.backend, opts.channel, opts.fast)
     sink = NullSink()
     try:
         pid = PID(config.controller, config.dt_s)
-        cycle = ControlCycle(driver, pid, profile.value)
-        with_plant = driver.plant_state() is not None
         if opts.log_path is not None:
-            from ewbd.mcaplog.writer import McapLogger
-            meta = {
-                "config": {"yaml": yaml.safe_dump(raw_config, sort_keys=False), "backend": opts.backend,
-                           "profile": profile.name, "duration_s": repr(duration), "fast": str(opts.fast)},
-                "versions": _versions(),
-                "controller": {k: repr(v) for k, v in pid.coefficients().items()},
-            }
-            attachments = [("effective-config.yaml", "application/yaml",
-                            yaml.safe_dump(raw_config, sort_keys=False).encode())]
-            if opts.config_file:
-                attachments.append((Path(opts.config_file).name, "application/yaml",
-                                    Path(opts.config_file).read_bytes()))
-            sink = McapLogger(opts.log_path, metadata=meta, attachments=attachments, with_plant=with_plant,
-                              blocking=opts.fast, batch_ticks=config.logging.batch_ticks,
-                              max_queued_batches=config.logging.max_queued_batches)
+            sink = new_logger(opts.log_path, config, raw_config, pid, driver, blocking=opts.fast,
+                              config_file=opts.config_file,
+                              run_info={"backend": opts.backend, "profile": profile.name,
+                                        "duration_s": repr(duration), "fast": str(opts.fast)})
             sink.start()
-        clock = SimulatedClock() if opts.fast else MonotonicClock()
-        # log_time = epoch at start + loop-clock time since start: never jumps
-        epoch_offset_ns = time.time_ns() - int(clock.now() * 1e9)
-        stop = threading.Event()
-        status_q: queue.Queue = queue.Queue(maxsize=1)
-        runner = LoopRunner(cycle=cycle, safety=Safety(config, on_bus=cls.on_bus), clock=clock, rate_hz=config.loop.rate_hz,
-                            n_ticks=n_ticks(duration, config.loop.rate_hz), sink=sink,
-                            epoch_offset_ns=epoch_offset_ns, auto_arm=config.loop.auto_arm, with_plant=with_plant,
-                            stop=stop, status=status_q if opts.live else None,
-                            status_interval_s=config.loop.status_interval_s)
-        rep = _run_threaded(runner, config, opts, stop, status_q, warnings)
+        runner = make_runner(config, driver, pid, profile.value, fast=opts.fast,
+                             n_ticks=n_ticks(duration, config.loop.rate_hz), sink=sink,
+                             auto_arm=config.loop.auto_arm, live=opts.live)
+        rep = run_threaded(runner, config, opts.fast, warnings)
     finally:
-        try:
-            driver.command_voltage(0.0)
-            driver.disable()
-        finally:
-            driver.close()
-            stats = sink.close() if hasattr(sink, "close") else None
+        stats = safe_close(driver, sink)
     summary = {"backend": opts.backend, "profile": profile.name, "fast": opts.fast,
                "log": str(opts.log_path) if opts.log_path else None, "warnings": warnings,
-               "loop": loop_summary(rep, config.loop.rate_hz)}
+               "loop": loop_summary(rep, config.loop.rate_hz), "faults": rep.fault_counts,
+               "events": [{"t_s": t - runner.start_s, "level": lv, "name": n, "message": m}
+                          for t, lv, n, m in rep.events if lv >= WARNING or n == "state"][:200]}
+    if hasattr(driver, "counters"):
+        summary["driver"] = driver.counters()
     if stats is not None:
         summary["logger"] = {"ticks_logged": stats.ticks_logged, "ticks_dropped": stats.ticks_dropped,
                              "batches_dropped": stats.batches_dropped, "events_logged": stats.events_logged,
                              "bytes_written": stats.bytes_written, "writer_error": stats.writer_error}
-    summary["faults"] = rep.fault_counts
-    summary["events"] = [{"t_s": t - runner.start_s, "level": lv, "name": n, "message": m} for t, lv, n, m in rep.events
-                         if lv >= WARNING or n == "state"][:200]
     return summary
 
 
-def _run_threaded(runner: LoopRunner, config, opts: RunOptions, stop, status_q, warnings) -> LoopReport:
+def run_threaded(runner: LoopRunner, config, fast: bool, warnings: list[str], on_signal=None) -> LoopReport:
     """The loop in its own thread (real-time settings apply to it only); signals here in the main thread."""
     result: dict = {}
     rt = config.loop.realtime
+    stop = runner.stop
 
     def body() -> None:
-        if not opts.fast:
+        if not fast:
             for w in apply_thread_settings(rt):
                 warnings.append(w)
                 runner.event(runner.clock.now(), WARNING, "realtime", w)
@@ -184,18 +205,20 @@ def _run_threaded(runner: LoopRunner, config, opts: RunOptions, stop, status_q, 
         except BaseException as exc:  # noqa: BLE001  (reported by the main thread)
             result["error"] = exc
 
-    if not opts.fast:
+    if not fast:
         warnings.extend(apply_process_settings(rt))
     for w in warnings:
         print(f"ewbd: warning: {w}", file=sys.stderr)
     stopped_by: list[str] = []
 
-    def on_signal(signum, _frame) -> None:
+    def handle(signum, _frame) -> None:
         stopped_by.append(signal.Signals(signum).name)
         stop.set()
+        if on_signal is not None:
+            on_signal(signum)
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    viewer = _StatusLine(status_q, sys.stderr) if opts.live else None
+    old = {s: signal.signal(s, handle) for s in (signal.SIGINT, signal.SIGTERM)}
+    viewer = _StatusLine(runner.status, sys.stderr) if runner.status is not None else None
     if viewer:
         viewer.start()
     loop = threading.Thread(target=body, name="ewbd-loop")

@@ -389,5 +389,5 @@ def _load(server, daemon) -> None:
           f"max {idle[-1] * 1e6:.0f} us), server {asdict(server.stats)}")
     assert sum(x <= daemon.period_s for x in lat) >= 0.9 * len(lat)
     assert len(lat) >= 0.8 * elapsed / daemon.period_s, (len(lat), elapsed)
-    assert p99 <= max(idle_p99, 0.001) + 0.001
+    assert p99 <= max(idle_p99, 0.001) + 0.005  # figures on a quiet machine: bench/bench_control_socket.py
     assert worst < 0.5

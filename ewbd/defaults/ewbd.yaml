@@ -83,6 +83,27 @@ safety:                          # each detection leads to the safe state: 0 V, 
   plausibility_time_s: 0.02      # residual beyond the band this long: seized wedge, broken load cell
   max_consecutive_overruns: 10
 
+service:                         # `ewbd serve` (systemd/ewbd.service), driven with `ewbctl`
+  backend: sim                   # the rig: socketcan (can.channel can0)
+  socket: /run/ewbd/control.sock # RuntimeDirectory=ewbd
+  socket_mode: "0660"
+  socket_group: null             # null: the service's own group
+  max_clients: 64
+  client_timeout_s: 10.0
+  request_timeout_s: 2.0
+  min_setpoint_n: 0.0
+  max_setpoint_n: 10217.0        # setpoints and profile forces outside are refused
+  max_profile_points: 100000
+  max_profile_duration_s: 3600.0
+  settable:                      # `ewbctl set KEY VALUE`, only within [min, max]
+    controller.kp: [0.0, 1.0e-3]
+    controller.ki: [0.0, 2.0e-3]
+    controller.kd: [0.0, 1.0e-4]
+  log_rotate_minutes: 60.0       # a new MCAP every hour ...
+  log_rotate_mb: 512.0           # ... or at this size, whichever first (and on `ewbctl log rotate`)
+  log_keep_days: 30.0            # older MCAP files in logging.directory are deleted ...
+  log_keep_gb: 20.0              # ... and the oldest while the total exceeds this
+
 design:                          # the sizing step of reference section 4
   braking_force_n: 7152.0
   sizing_efficiency: 0.65        # as published for the torque step

@@ -91,6 +91,10 @@ class MotorDriver(ABC):
         """Health on the loop clock; backends with a bus override this."""
         return DriverHealth(self.sample_age_s(now_s), 0.0, 0, "ok")
 
+    def alive_counters(self) -> tuple[int, int]:
+        """E2E alive counters of the newest telemetry frame and of the command sent last; -1 without a bus."""
+        return -1, -1
+
     def plant_state(self) -> tuple[float, ...] | None:
         """The true plant state, where the backend has one (the model); else None."""
         return None

@@ -404,6 +404,10 @@ class SocketCanDriver(MotorDriver):
             state = self.bus_state
         return DriverHealth(self.sample_age_s(now_s), self.heartbeat_age_s(now_s), self.e2e_errors, state)
 
+    def alive_counters(self) -> tuple[int, int]:
+        t = self.telemetry_counter
+        return (-1 if t is None else t), self.command_counter
+
     def loop_time(self, kernel_timestamp: float) -> float:
         """A frame's kernel receive time (CLOCK_REALTIME) on the loop's clock (monotonic)."""
         return kernel_timestamp - self._clock_offset

@@ -103,6 +103,8 @@ class LoopRunner:
         self._read = _Ring(stats_capacity)
         self.report = LoopReport()
         self.tick_count = 0  # read by watchdog monitors: progress of the loop
+        self.overruns = 0    # read by status reporters
+        self.start_s = 0.0
         self.test_stall_s = 0.0  # test hook: a tick that stalls this long once
 
     # --- events (cheap: the sink queues them to the writer process) ---
@@ -214,7 +216,7 @@ class LoopRunner:
                                s.encoder_counts, s.encoder_angle_rad, s.force_n, r, r - s.force_n, u,
                                pid.p_term_v if armed else 0.0, pid.i_term_v if armed else 0.0,
                                pid.d_term_v if armed else 0.0, pid.saturated and armed, late_us, compute_us,
-                               dl.overruns) + (tuple(x) if x is not None else _NO_PLANT))
+                               dl.overruns) + driver.alive_counters() + (tuple(x) if x is not None else _NO_PLANT))
             lat_add(late_us)
             comp_add(compute_us)
             read_add((t1 - t0) * 1e6)
@@ -225,6 +227,7 @@ class LoopRunner:
                 self._post_status(k, late_us, dl.overruns, cycle.setpoint_n, s)
             missed = dl.advance(clock.now())
             if missed:
+                self.overruns = dl.overruns
                 self.event(clock.now(), WARNING, "overrun", f"tick {k} overran: skipped {missed} period(s)")
             if armed:
                 fault = safety.overrun(missed)

@@ -29,6 +29,8 @@ TICK_FIELDS: tuple[str, ...] = (
     "lateness_us",
     "compute_us",
     "overruns",
+    "telemetry_alive_counter",
+    "command_alive_counter",
     "x_w_m",
     "v_w_mps",
     "theta_m_rad",
@@ -37,7 +39,8 @@ TICK_FIELDS: tuple[str, ...] = (
     "clamp_force_n",
 )
 
-INT_FIELDS = frozenset({"tick", "log_time_ns", "sample_time_ns", "encoder_counts", "overruns"})
+INT_FIELDS = frozenset({"tick", "log_time_ns", "sample_time_ns", "encoder_counts", "overruns",
+                        "telemetry_alive_counter", "command_alive_counter"})
 BOOL_FIELDS = frozenset({"saturated"})
 FLOAT_FIELDS = tuple(f for f in TICK_FIELDS if f not in INT_FIELDS and f not in BOOL_FIELDS)
 
@@ -53,7 +56,7 @@ def _code(name: str) -> str:
 #: struct format: little endian, no padding.
 TICK_FORMAT = "<" + "".join(_code(f) for f in TICK_FIELDS)
 TICK_STRUCT = struct.Struct(TICK_FORMAT)
-TICK_SIZE = TICK_STRUCT.size  # 177 bytes
+TICK_SIZE = TICK_STRUCT.size  # 193 bytes
 
 _NP_CODE = {"q": "<i8", "?": "?", "d": "<f8"}
 #: numpy dtype with the same packed layout as TICK_STRUCT.

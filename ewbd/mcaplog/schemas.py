@@ -25,6 +25,8 @@ _UNITS = {
     "lateness_us": "tick start lateness [us]",
     "compute_us": "tick compute time [us]",
     "overruns": "cumulative overrun count",
+    "telemetry_alive_counter": "E2E alive counter of the telemetry frame (-1: no bus)",
+    "command_alive_counter": "E2E alive counter of the command frame sent (-1: no bus)",
     "x_w_m": "true wedge position [m] (model backend)",
     "v_w_mps": "true wedge velocity [m/s] (model backend)",
     "theta_m_rad": "true motor angle [rad] (model backend)",
@@ -47,12 +49,14 @@ class TopicSpec:
 
 
 TELEMETRY = TopicSpec(
-    "/ewb/telemetry", "ewb.Telemetry", ("current_a", "encoder_counts", "encoder_angle_rad", "force_n")
+    "/ewb/telemetry", "ewb.Telemetry",
+    ("current_a", "encoder_counts", "encoder_angle_rad", "force_n", "telemetry_alive_counter")
 )
 CONTROL = TopicSpec(
     "/ewb/control",
     "ewb.Control",
-    ("setpoint_n", "error_n", "voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated"),
+    ("setpoint_n", "error_n", "voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated",
+     "command_alive_counter"),
 )
 LOOP = TopicSpec("/ewb/loop", "ewb.Loop", ("tick", "lateness_us", "compute_us", "overruns"))
 PLANT = TopicSpec(

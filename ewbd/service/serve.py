@@ -1,0 +1,290 @@
+"""`ewbd serve`: the service mode under systemd.
+
+The loop runs until stopped, never arms by itself, and takes its setpoints and profiles
+from the control socket. Threads: the loop (the only one touching the driver and the
+controller); the control server (validates requests, hands them to the loop through a
+bounded queue and waits briefly for the loop's answer); the supervisor (READY/STATUS for
+systemd, log rotation and retention); the watchdog monitor (WATCHDOG=1 only while the
+loop's tick count advances).
+"""
+from __future__ import annotations
+
+import os
+import queue
+import sys
+import threading
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from ewbd.controller import PID
+from ewbd.daemon import make_runner, new_logger, open_backend, run_threaded, safe_close
+from ewbd.errors import LogPathError
+from ewbd.loop.runner import INFO, WARNING, NullSink
+from ewbd.profiles import Profile
+from ewbd.service.control import ControlServer
+from ewbd.service.notify import Notifier, WatchdogMonitor
+from ewbd.service.protocol import RequestError, error_reply, validate_request
+
+TEST_HOOKS = os.environ.get("EWBD_TEST_HOOKS") == "1"  # enables {"cmd": "test_stall", "seconds": S}
+
+
+class SetpointSource:
+    """The setpoint of the service: a constant, or a profile started at a run time. Changed
+    only by requests the loop applies, so the loop thread is its only user."""
+
+    def __init__(self):
+        self.constant_n = 0.0
+        self.profile: Profile | None = None
+        self.t0 = 0.0
+
+    def value(self, t_s: float) -> float:
+        p = self.profile
+        if p is None:
+            return self.constant_n
+        if t_s - self.t0 > p.duration_s:  # done: hold its last value
+            self.constant_n, self.profile = p.values_n[-1], None
+            return self.constant_n
+        return p.value(t_s - self.t0)
+
+    def describe(self) -> str:
+        return f"profile {self.profile.name}" if self.profile else f"setpoint {self.constant_n:g} N"
+
+
+class RotatingSink:
+    """The loop's logger: forwards to the current MCAP logger, which the supervisor swaps
+    between ticks (through the request queue) on rotation."""
+
+    def __init__(self):
+        self.current = NullSink()
+        self.path: Path | None = None
+
+    def log_tick(self, values: tuple) -> None:
+        self.current.log_tick(values)
+
+    def log_event(self, log_time_ns: int, level: int, name: str, message: str) -> None:
+        self.current.log_event(log_time_ns, level, name, message)
+
+    @property
+    def writer_error(self):
+        return self.current.writer_error
+
+    @property
+    def dropped_ticks(self) -> int:
+        return self.current.dropped_ticks
+
+    def close(self):
+        return self.current.close() if hasattr(self.current, "close") else None
+
+
+class Service:
+    def __init__(self, config, raw_config: dict, backend: str, channel: str | None, config_file: str | None):
+        self.config, self.raw, self.backend, self.config_file = config, raw_config, backend, config_file
+        self.sv = config.service
+        self.log_dir = Path(config.logging.directory)
+        self.notifier = Notifier(unset_environment=True)  # the writer subprocess must not inherit NOTIFY_SOCKET
+        self.source = SetpointSource()
+        self.sink = RotatingSink()
+        self.requests: queue.Queue = queue.Queue(maxsize=64)
+        self.started_s = time.monotonic()
+        self.rotations = 0
+        self.deleted_logs = 0
+        self._log_opened_s = 0.0
+        self._rotate_now = threading.Event()
+        self._done = threading.Event()
+        try:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise LogPathError(f"log directory {self.log_dir}: cannot create ({exc.strerror or exc})") from None
+        if not os.access(self.log_dir, os.W_OK):
+            raise LogPathError(f"log directory {self.log_dir}: not writable")
+        self.driver = open_backend(config, backend, channel, fast=False)
+        self.pid = PID(config.controller, config.dt_s)
+        self.runner = make_runner(config, self.driver, self.pid, self.source.value, fast=False, n_ticks=None,
+                                  sink=self.sink, auto_arm=False, live=False, requests=self.requests)
+
+    # ------------------------------------------------------------------ logs
+    def _new_log_path(self) -> Path:
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+        return self.log_dir / f"ewbd-{stamp}.mcap"
+
+    def _open_logger(self):
+        path = self._new_log_path()
+        lg = new_logger(path, self.config, self.raw, self.pid, self.driver, blocking=False,
+                        config_file=self.config_file, run_info={"backend": self.backend, "mode": "serve"})
+        lg.start()
+        return lg, path
+
+    def rotate(self) -> Path:
+        """A new file: opened here (off the loop), swapped in between two ticks, the old one closed here."""
+        new, path = self._open_logger()
+        old = self.sink.current
+
+        def swap(runner, now_s):
+            if hasattr(old, "flush_pending"):
+                old.flush_pending()  # the old logger's loop-side batch, from the loop thread
+            self.sink.current, self.sink.path = new, path
+            return {"ok": True}
+        if self.runner.tick_count == 0 or not self._call_loop(swap)["ok"]:
+            self.sink.current, self.sink.path = new, path
+        self._log_opened_s = time.monotonic()
+        self.rotations += 1
+        if hasattr(old, "close"):
+            old.close()
+        self._retention()
+        return path
+
+    def _retention(self) -> None:
+        files = sorted((p for p in self.log_dir.glob("ewbd-*.mcap") if p != self.sink.path),
+                       key=lambda p: p.stat().st_mtime)
+        now = time.time()
+        total = sum(p.stat().st_size for p in files)
+        for p in files:
+            st = p.stat()
+            if now - st.st_mtime > self.sv.log_keep_days * 86400 or total > self.sv.log_keep_gb * 1e9:
+                try:
+                    p.unlink()
+                    total -= st.st_size
+                    self.deleted_logs += 1
+                except OSError:
+                    pass
+
+    # ------------------------------------------------------------------ requests
+    def _call_loop(self, fn) -> dict:
+        """Run fn(runner, now_s) in the loop thread between two ticks; wait for its answer."""
+        done = threading.Event()
+        box: dict = {}
+
+        def reply(result):
+            box["r"] = result
+            done.set()
+        try:
+            self.requests.put_nowait((fn, reply))
+        except queue.Full:
+            return {"ok": False, "error": "busy: too many requests queued for the control loop"}
+        if not done.wait(self.sv.request_timeout_s):
+            return {"ok": False, "error": f"the control loop did not answer within {self.sv.request_timeout_s:g} s"}
+        return box["r"]
+
+    def status(self) -> dict:
+        r, s = self.runner, self.runner.cycle.sample
+        return {"ok": True, "state": r.safety.state.value, "fault": r.safety.fault_cause, "tick": r.tick_count,
+                "rate_hz": self.config.loop.rate_hz, "overruns": r.overruns, "setpoint_n": r.cycle.setpoint_n,
+                "force_n": None if s is None else s.force_n, "source": self.source.describe(),
+                "backend": self.backend, "log_file": str(self.sink.path) if self.sink.path else None,
+                "log_dropped_ticks": self.sink.dropped_ticks, "uptime_s": time.monotonic() - self.started_s,
+                "faults": dict(r.safety.counts)}
+
+    def handle(self, req: dict) -> dict:
+        if TEST_HOOKS and isinstance(req, dict) and req.get("cmd") == "test_stall":
+            secs = float(req.get("seconds", 1.0))
+
+            def stall(runner, now_s):
+                runner.test_stall_s = secs
+                return {"ok": True}
+            return self._call_loop(stall)
+        try:
+            cmd = validate_request(req, self.sv)
+        except RequestError as exc:
+            return error_reply(str(exc))
+        name = cmd.name
+        if name == "status":
+            return self.status()
+        if name == "log_rotate":
+            self._rotate_now.set()
+            return {"ok": True, "message": "rotation requested"}
+        return self._call_loop(lambda runner, now_s: self._apply(cmd, runner, now_s))
+
+    def _apply(self, cmd, runner, now_s) -> dict:
+        """In the loop thread: the state changes a request asks for."""
+        t_run = now_s - runner.start_s
+        name = cmd.name
+        if name == "arm":
+            why = runner.arm(now_s)
+            return {"ok": why is None, **({"error": f"cannot arm: {why}"} if why else {"state": "armed"})}
+        if name == "disarm":
+            runner.disarm(now_s, "requested")
+            return {"ok": True, "state": runner.safety.state.value}
+        if name == "reset":
+            if not runner.reset_fault(now_s):
+                return {"ok": False, "error": f"no latched fault (state {runner.safety.state.value})"}
+            if hasattr(runner.driver, "reset_faults"):
+                runner.driver.reset_faults()  # and the driver board's own latch
+            return {"ok": True, "state": runner.safety.state.value}
+        if name == "setpoint":
+            self.source.profile, self.source.constant_n = None, float(cmd.value)
+            runner.event(now_s, INFO, "setpoint", f"setpoint {cmd.value:g} N")
+            return {"ok": True, "setpoint_n": cmd.value}
+        if name == "run":
+            self.source.profile, self.source.t0 = cmd.profile, t_run
+            runner.event(now_s, INFO, "profile", f"profile {cmd.profile.name} started ({cmd.profile.duration_s:g} s)")
+            return {"ok": True, "profile": cmd.profile.name, "duration_s": cmd.profile.duration_s}
+        if name == "stop":
+            self.source.profile, self.source.constant_n = None, 0.0
+            runner.event(now_s, INFO, "profile", "stopped: setpoint 0 N")
+            return {"ok": True, "setpoint_n": 0.0}
+        if name == "set":
+            section, key = cmd.key.split(".", 1)
+            params = runner.pid.params.model_copy(update={key: float(cmd.value)})
+            type(params).model_validate(params.model_dump())  # the section's own rules still hold
+            runner.pid.retune(params)
+            runner.event(now_s, WARNING, "set", f"{cmd.key} = {cmd.value:g}")
+            return {"ok": True, cmd.key: cmd.value}
+        return {"ok": False, "error": f"unknown command {name}"}
+
+    # ------------------------------------------------------------------ supervisor
+    def _supervise(self) -> None:
+        n, r = self.notifier, self.runner
+        ready = False
+        period = self.config.loop.status_interval_s
+        while not self._done.wait(period):
+            if not ready and r.tick_count > 0:
+                n.ready(f"{r.safety.state.value}, {self.config.loop.rate_hz:g} Hz")
+                ready = True
+            if ready:
+                n.status(f"{r.safety.state.value}; {self.config.loop.rate_hz:g} Hz; tick {r.tick_count}; "
+                         f"overruns {r.overruns}; {self.source.describe()}; "
+                         f"log {self.sink.path.name if self.sink.path else '-'}")
+            too_old = time.monotonic() - self._log_opened_s > self.sv.log_rotate_minutes * 60
+            try:
+                too_big = self.sink.path is not None and self.sink.path.stat().st_size > self.sv.log_rotate_mb * 1e6
+            except OSError:
+                too_big = False
+            if self._rotate_now.is_set() or too_old or too_big:
+                self._rotate_now.clear()
+                try:
+                    path = self.rotate()
+                    r.event(r.clock.now(), INFO, "log", f"rotated to {path.name}")
+                except Exception as exc:  # noqa: BLE001  the old file keeps going
+                    r.event(r.clock.now(), WARNING, "log", f"rotation failed: {exc}")
+
+    def serve(self) -> dict:
+        server = None
+        watchdog = None
+        supervisor = threading.Thread(target=self._supervise, name="ewbd-supervisor", daemon=True)
+        try:
+            lg, path = self._open_logger()
+            self.sink.current, self.sink.path = lg, path
+            self._log_opened_s = time.monotonic()
+            sv = self.sv
+            server = ControlServer(sv.socket, self.handle, mode=sv.socket_mode_bits, group=sv.socket_group,
+                                   max_clients=sv.max_clients, client_timeout_s=sv.client_timeout_s)
+            server.start()
+            supervisor.start()
+            if self.notifier.watchdog_interval_s:
+                watchdog = WatchdogMonitor(self.notifier, lambda: self.runner.tick_count)
+                watchdog.start()
+            # a busy server thread must not keep the loop off the GIL for the default 5 ms
+            sys.setswitchinterval(2e-4)
+            rep = run_threaded(self.runner, self.config, False, [],
+                               on_signal=lambda s: self.notifier.stopping("stopping: safe state"))
+        finally:
+            self.notifier.stopping("stopping")
+            self._done.set()
+            if watchdog is not None:
+                watchdog.stop()
+            if server is not None:
+                server.stop()
+            stats = safe_close(self.driver, self.sink)
+        return {"stopped_by": rep.stopped_by, "final_state": rep.final_state, "ticks": rep.ticks,
+                "rotations": self.rotations, "log": str(self.sink.path), "writer_error": getattr(stats, "writer_error", None)}
