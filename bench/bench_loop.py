@@ -4,17 +4,27 @@
     .venv/bin/python bench/bench_loop.py --seconds 5     # smoke run, about 40 s
     .venv/bin/python bench/bench_loop.py --json out.json # also write every number as JSON
 
+To measure another tree (e.g. a clean ``git archive HEAD`` copy while the work tree is
+mid-edit), put it first on PYTHONPATH: the ewbd console script and its writer process
+then import ewbd from there.
+
 Needs root (SCHED_FIFO) and cyclictest (Debian rt-tests, listed in .ci/apt-packages.txt).
 In one run, one after another (never at the same time), it measures:
 
 1. Wake-up latency of the machine: ``cyclictest -t 1 -i <period> -l <N> -m -q -h 5000
-   --json=FILE`` with ``--policy=fifo -p 80`` and with ``--policy=other`` (unless --no-other).
+   --histfile=/dev/null --json=FILE --default-system`` with ``--policy=fifo -p 80`` and
+   with ``--policy=other`` (unless --no-other).
    p50/p99 come from cyclictest's 1 us histogram (nearest rank; samples past 5000 us
    count as overflow above it), max from cyclictest. The timer slack of cyclictest's
    threads is set to 1 ns through /proc/PID/timerslack_ns right after start, because
    ewbd's loop thread sets its own to 1 ns (``prctl(PR_SET_TIMERSLACK, 1)``): with the
    default 50 us slack a SCHED_OTHER cyclictest is ~50 us worse and the pair is not like
    for like (slack does not apply to SCHED_FIFO; it is set there too, harmlessly).
+   Power management is like for like too: by default (``--pm as-ewbd``) cyclictest gets
+   ``--default-system``, because ewbd does not write /dev/cpu_dma_latency and
+   cyclictest otherwise holds it at 0 for itself (on a cpuidle-haltpoll guest that alone
+   took cyclictest's p50 from 50-65 us to 29-38 us). ``--pm dma0`` instead holds /dev/cpu_dma_latency at 0
+   through all four real-time runs (cyclictest then runs without --default-system).
 2. The ewbd loop, same rate, same policy: ``ewbd run --profile programme --duration S
    --log FILE.mcap --json`` with ``--set loop.realtime.sched_fifo_priority=80`` (and
    without it, as the pair of cyclictest ``other``). From the JSON summary: lateness
@@ -164,7 +174,7 @@ def hist_percentile(hist: dict[int, int], total: int, q: float) -> float:
 
 
 def run_cyclictest(exe: str, policy: str, prio: int, interval_us: int, seconds: float, cpu: int | None,
-                   tmp: Path) -> dict:
+                   tmp: Path, default_system: bool) -> dict:
     loops = max(1, int(round(seconds * 1e6 / interval_us)))
     jf = tmp / f"cyclictest-{policy}.json"
     cmd = [exe, f"--policy={policy}", "-t", "1", "-i", str(interval_us), "-l", str(loops), "-m", "-q",
@@ -173,6 +183,8 @@ def run_cyclictest(exe: str, policy: str, prio: int, interval_us: int, seconds: 
         cmd[2:2] = ["-p", str(prio)]
     if cpu is not None:
         cmd += ["-a", str(cpu)]
+    if default_system:
+        cmd.append("--default-system")
     with Phase() as ph:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         slack_ok = _set_slack_when_threads(proc, 2, 1)
@@ -208,20 +220,25 @@ def run_ewbd_rt(exe: str, rt: bool, prio: int, rate_hz: float, seconds: float, c
     threads: list[dict] = []
     with Phase() as ph:
         t0 = time.monotonic()
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
 
-        def sample() -> None:  # the loop has started ~2 s in (imports + writer start)
-            time.sleep(min(3.0, 1.0 + seconds / 2))
-            threads.extend(_thread_sched(proc.pid))
+        def sample() -> None:  # until the loop thread shows (RT policy, or the 1 ns slack it sets itself)
+            while proc.poll() is None:
+                ts = _thread_sched(proc.pid)
+                if any(t["policy"] != "OTHER" or t["timerslack_ns"] == 1 for t in ts):
+                    threads.extend(ts)
+                    return
+                time.sleep(0.2)
 
         s = threading.Thread(target=sample, daemon=True)
         s.start()
         out, err = proc.communicate()
         wall = time.monotonic() - t0
         s.join(5)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed (exit {proc.returncode}):\n{err}")
-    summ = json.loads(out)
+    try:  # a run that ended in a fault (e.g. safety's consecutive-overrun limit) still prints its summary
+        summ = json.loads(out)
+    except ValueError:
+        raise RuntimeError(f"{' '.join(cmd)} failed (exit {proc.returncode}):\n{err}") from None
     lp, lg = summ["loop"], summ.get("logger", {})
     log.unlink(missing_ok=True)
     return {"cmd": " ".join(cmd), "rt": rt, "wall_s": wall, "warnings": summ.get("warnings", []),
@@ -234,12 +251,13 @@ def run_ewbd_rt(exe: str, rt: bool, prio: int, rate_hz: float, seconds: float, c
             "bytes_written": lg.get("bytes_written"),
             "mcap_bytes_per_s": (lg.get("bytes_written") or 0) / seconds if seconds else float("nan"),
             "ticks_dropped": lg.get("ticks_dropped"), "batches_dropped": lg.get("batches_dropped"),
-            "writer_error": lg.get("writer_error"), "final_state": lp["final_state"], "phase": ph.as_dict()}
+            "writer_error": lg.get("writer_error"), "final_state": lp["final_state"],
+            "fault_cause": lp.get("fault_cause"), "exit_code": proc.returncode, "phase": ph.as_dict()}
 
 
-def _timed(cmd: list[str]) -> tuple[float, str]:
+def _timed(cmd: list[str], cwd: Path) -> tuple[float, str]:
     t0 = time.monotonic()
-    p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd)
     wall = time.monotonic() - t0
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed (exit {p.returncode}):\n{p.stderr}")
@@ -254,12 +272,12 @@ def run_fast(exe: str, repeats: int, tmp: Path) -> dict:
     walls, zeros, rbig, rtiny, summaries = [], [], [], [], []
     with Phase() as ph:
         for _ in range(repeats):
-            w, out = _timed(full_cmd)
+            w, out = _timed(full_cmd, tmp)
             walls.append(w)
             summaries.append(json.loads(out))
-            zeros.append(_timed(zero_cmd)[0])
-            rbig.append(_timed(rep_big)[0])
-            rtiny.append(_timed(rep_tiny)[0])
+            zeros.append(_timed(zero_cmd, tmp)[0])
+            rbig.append(_timed(rep_big, tmp)[0])
+            rtiny.append(_timed(rep_tiny, tmp)[0])
     wall, zero = statistics.median(walls), statistics.median(zeros)
     report_cost = max(0.0, statistics.median(rbig) - statistics.median(rtiny))
     s = summaries[len(summaries) // 2]
@@ -312,6 +330,10 @@ def print_report(res: dict) -> None:
           f"  virtualization: {env['virt']}")
     print(f"  loop: {res['rate_hz']:g} Hz ({res['interval_us']} us), {res['seconds']:g} s per real-time run, "
           f"SCHED_FIFO priority {res['prio']}, CPU affinity {res['cpu'] if res['cpu'] is not None else 'none'}")
+    print(f"  power management: {res['pm']} ("
+          + ("/dev/cpu_dma_latency held at 0 for all real-time runs" if res["pm"] == "dma0" else
+             "cyclictest --default-system: neither program touches /dev/cpu_dma_latency") + ")"
+          + f"; cpuidle driver {env['cpuidle']}")
     print()
     print("wake-up lateness (us)                     p50      p99      max   >=1 period  overruns/skipped  "
           "others' CPU  steal")
@@ -354,7 +376,8 @@ def print_report(res: dict) -> None:
     for k in ("ewbd_fifo", "ewbd_other"):
         r = res.get(k)
         if r and (r["warnings"] or r["writer_error"] or r["final_state"] == "fault"):
-            print(f"  {k}: warnings {r['warnings']} writer_error {r['writer_error']} state {r['final_state']}")
+            print(f"  {k}: warnings {r['warnings']} writer_error {r['writer_error']} state {r['final_state']}"
+                  f" ({r['fault_cause']}), exit {r['exit_code']}")
     print()
     fa = res["fast"]
     print(f"ewbd --fast, programme ({PROGRAMME_S:g} s simulated), full logging, median of {fa['repeats']}")
@@ -387,6 +410,9 @@ def main() -> int:
     ap.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority (default 80)")
     ap.add_argument("--cpu", type=int, default=None, help="pin cyclictest and the ewbd loop thread to this CPU")
     ap.add_argument("--no-other", action="store_true", help="skip the SCHED_OTHER pair")
+    ap.add_argument("--pm", choices=("as-ewbd", "dma0"), default="as-ewbd",
+                    help="as-ewbd: cyclictest --default-system, like ewbd (default); "
+                         "dma0: hold /dev/cpu_dma_latency at 0 through all real-time runs")
     ap.add_argument("--fast-repeats", type=int, default=3)
     ap.add_argument("--ewbd", default=str(ROOT / ".venv" / "bin" / "ewbd"))
     ap.add_argument("--cyclictest", default=shutil.which("cyclictest") or "cyclictest")
@@ -402,21 +428,32 @@ def main() -> int:
     t_start = time.monotonic()
     virt = subprocess.run(["systemd-detect-virt"], capture_output=True, text=True).stdout.strip() \
         if shutil.which("systemd-detect-virt") else "?"
+    try:
+        cpuidle = Path("/sys/devices/system/cpu/cpuidle/current_driver").read_text().strip()
+    except OSError:
+        cpuidle = "?"
     res: dict = {"rate_hz": args.rate, "interval_us": interval_us, "seconds": args.seconds, "prio": args.priority,
-                 "cpu": args.cpu,
+                 "cpu": args.cpu, "pm": args.pm,
                  "env": {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "platform": platform.platform(),
                          "kernel_version": platform.version(), "ncpu": NCPU, "python": platform.python_version(),
-                         "virt": virt or "none detected", "loadavg": os.getloadavg()}}
+                         "virt": virt or "none detected", "loadavg": os.getloadavg(),
+                         "cpuidle": cpuidle}}
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as td:
         tmp = Path(td)
         pairs = [("fifo", True)] + ([] if args.no_other else [("other", False)])
+        dma_fd = None
+        if args.pm == "dma0":
+            dma_fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)  # the request holds while the fd is open
+            os.write(dma_fd, (0).to_bytes(4, sys.byteorder, signed=True))
         for policy, rt in pairs:
             print(f"[bench] cyclictest --policy={policy}, {args.seconds:g} s ...", file=sys.stderr, flush=True)
             res[f"ct_{policy}"] = run_cyclictest(args.cyclictest, policy, args.priority, interval_us, args.seconds,
-                                                 args.cpu, tmp)
+                                                 args.cpu, tmp, default_system=args.pm == "as-ewbd")
             res["env"]["kernel_realtime"] = res[f"ct_{policy}"]["kernel_realtime"]
             print(f"[bench] ewbd run ({policy}), {args.seconds:g} s ...", file=sys.stderr, flush=True)
             res[f"ewbd_{policy}"] = run_ewbd_rt(args.ewbd, rt, args.priority, args.rate, args.seconds, args.cpu, tmp)
+        if dma_fd is not None:
+            os.close(dma_fd)
         print(f"[bench] ewbd --fast x{args.fast_repeats} ...", file=sys.stderr, flush=True)
         res["fast"] = run_fast(args.ewbd, args.fast_repeats, tmp)
 

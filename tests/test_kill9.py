@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -29,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 from mcap.records import Channel, Footer, Message
 from mcap.stream_reader import StreamReader
 
@@ -112,20 +114,34 @@ def test_kill9_daemon_keeps_the_log_up_to_one_second_before(tmp_path):
     n = len(ticks)
     t = np.array(times, dtype=np.int64)
     loss_s = (kill_ns - int(t[-1])) * 1e-9 if n else float("inf")
-    print(f"\n[kill9] {n} ticks logged ({n / max(1, n) and (t[-1] - t[0]) * 1e-9 + 0.001:.2f} s of loop time); "
+    span_s = (t[-1] - t[0]) * 1e-9 if n else 0.0
+    print(f"\n[kill9] {n} ticks logged over {span_s:.2f} s of loop time (last tick {ticks[-1] if n else None}); "
           f"file {'finalized (footer)' if footer else f'truncated ({tail_err})'}, {log.stat().st_size} bytes; "
           f"newest tick {loss_s * 1e3:.1f} ms before the kill; writer gone {writer_exit_s:.2f} s after the kill; "
           f"topics {counts}")
     assert not lingering, "the MCAP writer process outlived the killed daemon by 20 s"
     assert n > 0
-    # continuity: every tick from 0 on, no gap, no duplicate
-    assert ticks == list(range(n)), next(i for i, k in enumerate(ticks) if k != i)
-    period_ns = np.diff(t)
-    assert (period_ns > 0).all()
-    rate = float(d.metadata.get("config", {}).get("rate_hz", 0) or 0) or None
-    dt = np.median(period_ns)
-    # deadlines: log_time = start + k * period (an overrun skips periods, but never goes back)
-    assert np.all(np.abs(period_ns / dt - np.round(period_ns / dt)) < 0.01), period_ns[:20]
+    # continuity. ``tick`` is the loop's deadline index: an overrun skips periods (not caught up),
+    # so a gap in it is legitimate exactly where the loop reported one: the cumulative ``overruns``
+    # of the next tick is one more, and /ewb/events has "tick k overran: skipped m period(s)".
+    k = np.array(ticks, dtype=np.int64)
+    assert k[0] == 0
+    step = np.diff(k)
+    assert (step >= 1).all(), "ticks out of order or repeated"
+    ovr = d["/ewb/loop"]["overruns"]
+    np.testing.assert_array_equal(np.diff(ovr), (step > 1).astype(np.int64))
+    reported = {}
+    for e in d.events:
+        m = re.fullmatch(r"tick (\d+) overran: skipped (\d+) period\(s\)", e.message)
+        if e.name == "overrun" and m:
+            reported[int(m.group(1))] = int(m.group(2))
+    gaps = {int(k[i]): int(step[i] - 1) for i in np.flatnonzero(step > 1)}
+    assert all(reported.get(kk) == m for kk, m in gaps.items()), \
+        {kk: (m, reported.get(kk)) for kk, m in gaps.items() if reported.get(kk) != m}
+    # log_time (ns since the epoch) = start + tick * period: the deadlines themselves
+    cfg = yaml.safe_load(d.metadata["config"]["yaml"])
+    period_ns = 1e9 / float(cfg["loop"]["rate_hz"])
+    assert np.all(np.abs((t - t[0]) - k * period_ns) < 1000), "log_time is not start + tick * period"
     # the bound
     assert loss_s <= MAX_LOSS_S, loss_s
     assert int(t[-1]) <= kill_ns + 5_000_000, (t[-1] - kill_ns) / 1e6
@@ -134,8 +150,7 @@ def test_kill9_daemon_keeps_the_log_up_to_one_second_before(tmp_path):
         if topic in counts:
             assert counts[topic] == n, (topic, counts)
     assert len(d["/ewb/loop"]) == n
-    np.testing.assert_array_equal(d["/ewb/loop"]["tick"], np.arange(n))
+    np.testing.assert_array_equal(d["/ewb/loop"]["tick"], k)
     assert d.truncated == (not footer)
     # the run was in progress: the step was being driven (model backend)
     assert np.nanmax(d["/ewb/telemetry"]["force_n"]) > 1000.0
-    del rate
