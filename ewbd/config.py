@@ -30,6 +30,7 @@ class RealtimeParams(BaseModel):
     cpu_affinity: list[int] | None = Field(description="CPUs the loop thread may run on")
     mlockall: bool
     gc: Literal["freeze", "disable", "none"] = Field(description="garbage collector around the loop")
+    cpu_dma_latency_us: int | None = Field(ge=0, description="hold /dev/cpu_dma_latency at this (0: no deep C-states)")
 
 
 class LoopParams(BaseModel):

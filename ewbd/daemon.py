@@ -57,13 +57,15 @@ def check_log_path(path: Path) -> None:
 
 
 def _versions() -> dict[str, str]:
-    import can
-    import control
-    import mcap
-    import scipy
-    return {"ewbd": __version__, "python": platform.python_version(), "numpy": np.__version__,
-            "scipy": scipy.__version__, "control": control.__version__, "python-can": can.__version__,
-            "mcap": getattr(mcap, "__version__", "?"), "platform": platform.platform()}
+    """From the installed distributions' metadata: importing python-control alone costs a second."""
+    from importlib.metadata import PackageNotFoundError, version
+    out = {"ewbd": __version__, "python": platform.python_version(), "platform": platform.platform()}
+    for dist in ("numpy", "scipy", "control", "python-can", "cantools", "mcap", "pydantic"):
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
 
 
 def _pctl(values, q) -> float:
@@ -71,7 +73,10 @@ def _pctl(values, q) -> float:
 
 
 def loop_summary(rep: LoopReport, rate_hz: float) -> dict:
-    return {"ticks": rep.ticks, "rate_hz": rate_hz, "overruns": rep.overruns, "skipped_periods": rep.skipped_periods,
+    return {"ticks": rep.ticks, "ticks_executed": rep.ticks_executed, "rate_hz": rate_hz,
+            "simulated_s": rep.ticks / rate_hz, "wall_s": rep.wall_s,
+            "realtime_factor": (rep.ticks / rate_hz) / rep.wall_s if rep.wall_s > 0 else float("nan"),
+            "overruns": rep.overruns, "skipped_periods": rep.skipped_periods,
             "lateness_us_p50": _pctl(rep.lateness_us, 50), "lateness_us_p99": _pctl(rep.lateness_us, 99),
             "lateness_us_max": rep.max_lateness_us, "compute_us_p50": _pctl(rep.compute_us, 50),
             "compute_us_p99": _pctl(rep.compute_us, 99), "read_us_p50": _pctl(rep.read_us, 50),
@@ -249,6 +254,8 @@ def format_summary(summary: dict) -> str:
              f"  loop: lateness p50 {lp['lateness_us_p50']:.1f} us, p99 {lp['lateness_us_p99']:.1f} us, "
              f"max {lp['lateness_us_max']:.1f} us; compute p50 {lp['compute_us_p50']:.1f} us, "
              f"p99 {lp['compute_us_p99']:.1f} us; overruns {lp['overruns']} ({lp['skipped_periods']} periods skipped)",
+             f"  ticks executed {lp['ticks_executed']} of {lp['ticks']}; loop wall time {lp['wall_s']:.3f} s "
+             f"({lp['realtime_factor']:.1f}x real time)",
              f"  state at the end: {lp['final_state']}" + (f" ({lp['fault_cause']})" if lp["fault_cause"] else "")]
     lg = summary.get("logger")
     if lg:

@@ -17,6 +17,9 @@ injects:
                         again 10 times 2 ms apart (stale/out-of-order counter) -> e2e_errors
 * ``unknown_id_flood``  0x7A0 frames at up to 7,500 frames/s (a 1 Mbit/s bus carries
                         ~7,400 8-byte frames/s) for 1.5 s     -> NO fault, step reached
+
+and stops the daemon with SIGTERM ``POST_S`` after the injection (its summary then says
+``stopped_by: SIGTERM``; a fault still makes the exit status 1).
 * ``interface_down``    ``ip link set vcan0 down``, 0.5 s later up again -> bus (or backend)
 
 For every fault: the daemon exits 1 with the expected kind counted once in the summary
@@ -51,8 +54,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 RATE = 200
 FORCE = 2000.0
-DURATION_S = 3.5              # daemon run (loop time); the injection comes ~1 s after arming
+DURATION_S = 20.0             # --duration: a backstop only; the script stops the daemon (SIGTERM)
 INJECT_AFTER_ARMED_S = 1.0
+POST_S = 2.0                  # ... POST_S after the injection. Not a fixed --duration: the loop's first
+                              # tick sometimes stalls ~2 s in the guest, which would eat the run's time
 NATIVE = os.environ.get("EWBD_VCAN_MODE") == "native"
 # as in tests/test_vcan_e2e.py: the UML guest stalls for tens of ms
 TLM_TIMEOUT_S = 0.05 if NATIVE else 0.25
@@ -124,6 +129,8 @@ def _script(tmp: Path, inject: str) -> str:
         INJ=$(now)
         {textwrap.indent(inject, "        ").strip()}
         INJ_DONE=$(now)
+        sleep {POST_S}
+        kill -TERM $D 2>/dev/null
         wait $D; RC=$?
         kill -TERM $FW 2>/dev/null; wait $FW; FWRC=$?
         sleep 0.2
@@ -204,6 +211,8 @@ def _check_fault(name, times, summary, log, bus, files, diag, kinds):
     assert loop["final_state"] == "fault", loop
     kind = next((k for k in kinds if summary["faults"] == {k: 1}), None)
     assert kind is not None, (summary["faults"], loop["fault_cause"], kinds)
+    # the daemon was running all along until the script stopped it (a "backend" fault ends the run)
+    assert loop["stopped_by"] == "SIGTERM" or kind == "backend", loop
     ev = [e for e in summary["events"] if e["level"] == 4 and e["name"] == "fault"]
     assert len(ev) == 1 and ev[0]["message"].startswith(kind), summary["events"]
     # ---- the MCAP: the event at level 4 (ERROR), after the injection, within the bound
@@ -234,7 +243,7 @@ def _check_fault(name, times, summary, log, bus, files, diag, kinds):
     later = [(t - inj, f.signals) for t, f in cmds if t >= safe and not _is_safe(f)]
     assert not later, later[:5]
     n_safe = sum(1 for t, f in cmds if t >= safe)
-    assert n_safe >= 0.3 * RATE * (DURATION_S - INJECT_AFTER_ARMED_S - MAX_DETECT_S - 0.5), n_safe  # it kept sending them
+    assert n_safe >= 0.3 * RATE * (POST_S - MAX_DETECT_S), n_safe  # it kept sending them, every tick
     res["safe_cmds"] = n_safe
     return res
 
@@ -352,6 +361,7 @@ def test_flood_of_unknown_ids_no_fault(vcan_env, tmp_path):  # noqa: F811
           f"skipped {loop['skipped_periods']}/{loop['ticks']}"
           + (f"\n  driver counters: { {k: v for k, v in drv.items() if v} }" if drv else ""))
     assert times["daemon_rc"] == 0 and loop["final_state"] == "armed" and summary["faults"] == {}, (summary, diag)
+    assert loop["stopped_by"] == "SIGTERM", loop  # it ran through the flood until stopped
     assert not [e for e in log.events if e.level >= 4], log.events
     # the flood was real: thousands of frames/s (UML cannot reach 7,400/s with everything else running)
     assert len(flood) >= 1500, len(flood)

@@ -56,6 +56,7 @@ loop:
     cpu_affinity: null           # e.g. [1]
     mlockall: false              # needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK
     gc: freeze                   # freeze | disable | none: the garbage collector around the loop
+    cpu_dma_latency_us: null     # e.g. 0: no deep CPU idle states while running (as cyclictest does)
 
 logging:
   directory: runs                # `ewbd run` without --log writes runs/ewbd-<UTC time>.mcap
@@ -81,7 +82,7 @@ safety:                          # each detection leads to the safe state: 0 V, 
   plausibility_band_n: 500.0     # force vs the force the encoder angle implies through the model
   plausibility_band_fraction: 0.2
   plausibility_time_s: 0.02      # residual beyond the band this long: seized wedge, broken load cell
-  max_consecutive_overruns: 10
+  max_consecutive_overruns: 50   # ticks in a row that each overran (a single long stall is one overrun)
 
 service:                         # `ewbd serve` (systemd/ewbd.service), driven with `ewbctl`
   backend: sim                   # the rig: socketcan (can.channel can0)

@@ -41,8 +41,18 @@ def apply_thread_settings(rt) -> list[str]:
     return warnings
 
 
+_held: list[int] = []  # file descriptors held open for the process's lifetime
+
+
 def apply_process_settings(rt) -> list[str]:
     warnings = []
+    if rt.cpu_dma_latency_us is not None:
+        try:
+            fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+            os.write(fd, int(rt.cpu_dma_latency_us).to_bytes(4, "little"))
+            _held.append(fd)  # the PM QoS request lasts while the file is open
+        except OSError as exc:
+            warnings.append(f"realtime: cpu_dma_latency {rt.cpu_dma_latency_us} us not applied: {_why(exc)}")
     if rt.mlockall:
         libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
         if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:

@@ -45,7 +45,9 @@ class NullSink:
 
 @dataclass
 class LoopReport:
-    ticks: int = 0
+    ticks: int = 0              # deadlines passed (executed + skipped)
+    ticks_executed: int = 0
+    wall_s: float = 0.0
     overruns: int = 0
     skipped_periods: int = 0
     lateness_us: array = field(default_factory=lambda: array("f"))
@@ -156,11 +158,13 @@ class LoopRunner:
         ARMED = LoopState.ARMED
         start = clock.now()
         self.start_s = start
+        wall0 = time.perf_counter()
         dl = Deadlines(start, period)
         rep = self.report
         n_ticks = self.n_ticks
         requests = self.requests
         max_late = 0.0
+        executed = 0
         self.event(start, INFO, "state", "disarmed: loop started")
         while not self.stop.is_set():
             k = dl.k
@@ -233,12 +237,17 @@ class LoopRunner:
                 fault = safety.overrun(missed)
                 if fault is not None:
                     self._fault(clock.now(), *fault)
+            executed += 1
             if sink.writer_error is not None:
                 if safety.state is not LoopState.FAULT:
                     self._fault(clock.now(), "log_writer", f"log writer failed: {sink.writer_error}")
                 break
         self._safe_state()
+        if sink.writer_error is not None and safety.state is not LoopState.FAULT:
+            self._fault(clock.now(), "log_writer", f"log writer failed: {sink.writer_error}")
+        rep.wall_s = time.perf_counter() - wall0
         rep.ticks = self.tick_count
+        rep.ticks_executed = executed
         rep.overruns = dl.overruns
         rep.skipped_periods = dl.skipped
         rep.lateness_us = self._lat.values()

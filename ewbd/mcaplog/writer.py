@@ -75,6 +75,7 @@ class McapLogger:
         self._public_api_only = _public_api_only
         self.slot_size = max(8 + batch_ticks * TICK_SIZE, 8192)
         self._buf = bytearray(batch_ticks * TICK_SIZE)
+        self._polls = 0
         self._n = 0
         self._off = 0
         self._deadline = 0
@@ -158,7 +159,7 @@ class McapLogger:
         proc = None
         try:
             proc = subprocess.Popen(
-                [sys.executable, "-m", "ewbd.mcaplog._proc"],
+                [sys.executable, "-P", "-m", "ewbd.mcaplog._proc"],  # -P: not the cwd first on sys.path
                 stdin=subprocess.PIPE,
                 pass_fds=(db_r, st_w),
                 env=env,
@@ -264,7 +265,10 @@ class McapLogger:
     def writer_error(self) -> str | None:
         """Non-blocking: the writer's error message, or None while it is healthy."""
         if self._error is None and self._started:
-            if _U32.unpack_from(self._mm, 8)[0] or self._proc.poll() is not None:
+            # the shared-memory error flag every call; whether the process still lives (a
+            # waitpid system call) only every 64th: this is asked once per loop tick
+            self._polls += 1
+            if _U32.unpack_from(self._mm, 8)[0] or ((self._polls & 63) == 0 and self._proc.poll() is not None):
                 self._drain_status(0)
                 if self._error is None and self._proc.poll() is not None and not self._closed:
                     self._error = f"writer process died (exit code {self._proc.returncode})"
