@@ -5,13 +5,13 @@ by ONE bash script (in UML every run is a fresh kernel).
 Checks: the daemon's loop reaches the 2000 N step within 2 %; the bus as recorded by
 candump and decoded with the DBC by cantools agrees with the MCAP log:
 
-* every distinct telemetry sample in /ewb/telemetry (distinct publish_time = the frame's
-  kernel timestamp moved onto the loop clock, then to epoch) is matched to the
-  DRV_Telemetry frame in the candump log with the nearest kernel timestamp, and its
+* every distinct telemetry sample in /ewb/telemetry is matched by its alive counter
+  (``telemetry_alive_counter``) to a DRV_Telemetry frame in the candump log (among the
+  frames of the nearest periods: the 4-bit counter wraps every 16 frames), and its
   force (and current, and encoder counts mod 2^16) equal that frame's to the signal's
   resolution;
-* the PC_DriverCmd frames on the bus, in order, carry /ewb/control's voltage_cmd_v of
-  every tick, to 0.5 mV (the daemon sends exactly one command per tick).
+* the PC_DriverCmd frames on the bus carry /ewb/control's ``command_alive_counter`` and
+  ``voltage_cmd_v`` of every tick, in order, to 0.5 mV (one command per tick).
 
 Timing bounds are generous: the guest has one CPU and slow system calls.
 """
@@ -120,25 +120,36 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
     bus = _candump(tmp_path / "bus.log", db)
     tlm, cmd = bus.get("DRV_Telemetry", []), bus.get("PC_DriverCmd", [])
     assert len(tlm) > 0.8 * 3 * RATE and len(cmd) >= len(ctl)
-    # telemetry: distinct samples by publish time (kernel timestamp), nearest bus frame
+    # telemetry, matched by alive counter: each distinct sample (by publish time) to the bus
+    # frame with the same Tlm_Counter among the frames of the nearest few periods (the counter
+    # wraps every 16 frames; the kernel timestamp only narrows the window)
     bus_t = np.array([ts for ts, _ in tlm])
+    bus_ctr = np.array([sg["Tlm_Counter"] for _, sg in tlm])
     pub = tel.publish_time
+    ctr = tel["telemetry_alive_counter"]
     distinct = np.flatnonzero(np.diff(pub, prepend=pub[0] - 1) != 0)
     matched = 0
     for i in distinct:
-        j = int(np.argmin(np.abs(bus_t - pub[i] * 1e-9)))
-        if abs(bus_t[j] - pub[i] * 1e-9) > 0.001:
+        near = np.flatnonzero((np.abs(bus_t - pub[i] * 1e-9) < 6.0 / RATE) & (bus_ctr == ctr[i]))
+        if near.size != 1:
             continue
-        sig = tlm[j][1]
+        sig = tlm[int(near[0])][1]
         assert abs(sig["Tlm_ClampForce"] - f[i]) <= 0.25, (i, sig, f[i])
         assert abs(sig["Tlm_Current"] - tel["current_a"][i]) <= 0.00125
         assert sig["Tlm_EncoderCounts"] == int(tel["encoder_counts"][i]) & 0xFFFF
         matched += 1
     assert matched >= 0.95 * len(distinct), (matched, len(distinct))
-    # commands: one per tick, in order (the daemon's trailing safe-state frames follow)
+    # commands, matched by alive counter: one PC_DriverCmd per tick, in order; tick k's
+    # command carries /ewb/control.command_alive_counter[k] and its voltage_cmd_v
     u_log = ctl["voltage_cmd_v"]
+    c_log = ctl["command_alive_counter"]
+    c_bus = np.array([s["Cmd_Counter"] for _, s in cmd])
     u_bus = np.array([s["Cmd_Voltage"] for _, s in cmd])
-    best = min(range(0, 6), key=lambda off: np.sum(np.abs(u_bus[off:off + len(u_log)] - u_log) > 0.00026))
+    # the daemon's first commands (before the first logged tick) shift the sequence: find the
+    # offset where the counters line up, then every tick must agree in counter and voltage
+    offsets = [o for o in range(0, 16) if o + len(c_log) <= len(c_bus) and np.all(c_bus[o:o + len(c_log)] == c_log)]
+    assert offsets, "no alignment of the bus command counters with /ewb/control's"
+    best = offsets[0]
     diff = np.abs(u_bus[best:best + len(u_log)] - u_log)
     assert np.all(diff <= 0.00026), (best, int(np.sum(diff > 0.00026)), len(u_log))
     assert np.max(np.abs(u_log)) > 1.0  # the step really was driven
