@@ -123,7 +123,7 @@ class FirmwareSim:
         # counters
         self.rx_frames = self.commands = self.crc_errors = self.length_errors = 0
         self.counter_errors = self.unknown_frames = self.error_frames = 0
-        self.tx_frames = self.tx_errors = 0
+        self.tx_frames = self.tx_errors = self.rx_errors = 0
         self.telemetry_sent = self.status_sent = 0
         self.estops = self.fault_resets = 0
 
@@ -260,7 +260,12 @@ class FirmwareSim:
         self.now_s = now_s
         bus = self.bus
         while True:
-            msg = bus.recv(0.0)
+            try:
+                msg = bus.recv(0.0)
+            except (self._can.CanError, OSError):
+                # interface down: nothing to receive; the command watchdog below turns the output off
+                self.rx_errors += 1
+                break
             if msg is None:
                 break
             self._handle(msg, now_s)

@@ -239,3 +239,20 @@ def test_no_fault_without_injection():
         assert abs(rig.driver._sample.force_n - 2000.0) < 0.02 * 2000.0
     finally:
         rig.close()
+
+
+def test_hardware_estop_released_then_reset_rearms():
+    rig = FaultRig()
+    rig.on_tick_hooks.append(_from(K_INJ, _estop_hw))
+    rep = rig.run(400)
+    try:
+        assert rig.runner.safety.fault_kind == "driver_fault"
+        rig.firmware.hardware_estop(False)           # the operator releases the E-stop
+        assert rig.runner.reset_fault(rig.clock.now())
+        rig.driver.reset_faults()                    # PC_FaultReset: the board's latch
+        rig.on_tick_hooks.clear()
+        rep = rig.run(800)                           # auto-arm once the driver is healthy again
+        assert rep.final_state == "armed", rep.fault_cause
+        assert rig.driver._sample.fault_bits == 0
+    finally:
+        rig.close()

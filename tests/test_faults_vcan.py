@@ -302,8 +302,7 @@ def test_interface_down_mid_run(vcan_env, tmp_path):  # noqa: F811
     once, in the summary and the MCAP, within MAX_DETECT_S; its sends failed; nothing but the safe
     state is sent once the interface is up again. Firmware side (the same interface): it lost the
     commands, so its watchdog must latch CmdTimeout with the output off, visible on the bus once the
-    interface is up. The firmware-sim currently dies on the ENETDOWN its receive raises
-    (ewbd/firmware_sim.py, FirmwareSim.step: bus.recv unguarded): then that part is an xfail."""
+    interface is up."""
     name = "interface_down"
     times, summary, log, bus, files, diag, kinds = _run_scenario(vcan_env, tmp_path, name)
     res = _check_fault(name, times, summary, log, bus, files, diag, kinds)
@@ -337,9 +336,7 @@ def test_interface_down_mid_run(vcan_env, tmp_path):  # noqa: F811
     if res["kind"] == "bus":
         assert len(cmd2) >= 0.3 * RATE * 0.5, len(cmd2)  # still running: the safe state, every tick
     # ---- the firmware side
-    if fw_crashed:
-        pytest.xfail("firmware-sim died on ENETDOWN from bus.recv (ewbd/firmware_sim.py FirmwareSim.step): "
-                     "no firmware-side safe state to observe")
+    assert not fw_crashed, files["fw.err"]  # the firmware keeps running with the interface down
     assert times["firmware_rc"] == 0, (times, files["fw.err"])
     assert fw.get("faults", 0) & 1, fw  # bit 0: Sts_Flt_CmdTimeout
     assert tlm2 and all(f.signals["Tlm_OutputEnabled"] == 0 and f.signals["Tlm_FaultActive"] == 1 for _, f in tlm2)

@@ -334,11 +334,19 @@ def test_repeated_counter_rejected_jump_counted(link):
     fake.telemetry(force=2.0, counter=5)   # replayed / stale: rejected
     s = drv.read(time.monotonic())
     assert s.force_n == 1.0 and drv.counter_repeats == 1
-    fake.telemetry(force=3.0, counter=8)   # two frames lost: accepted, counted
+    fake.telemetry(force=3.0, counter=7)   # one frame lost: tolerated (max_lost 1), accepted, counted
     s = drv.read(time.monotonic())
-    assert s.force_n == 3.0 and drv.counter_jumps == 1 and drv.lost_frames == 2
-    fake.telemetry(force=4.0, counter=9)
-    assert drv.read(time.monotonic()).force_n == 4.0 and drv.counter_repeats == 1 and drv.counter_jumps == 1
+    assert s.force_n == 3.0 and drv.counter_jumps == 1 and drv.lost_frames == 1
+    fake.telemetry(force=4.0, counter=10)  # two lost: more than tolerated, rejected (counted), resync
+    s = drv.read(time.monotonic())
+    assert s.force_n == 3.0 and drv.counter_jumps == 2 and drv.lost_frames == 3
+    fake.telemetry(force=5.0, counter=11)
+    assert drv.read(time.monotonic()).force_n == 5.0
+    fake.telemetry(force=1.0, counter=9)   # an old frame replayed out of order: never fresh data
+    fake.telemetry(force=6.0, counter=12)  # the next real one jumps from the replay's counter: also rejected
+    fake.telemetry(force=7.0, counter=13)
+    s = drv.read(time.monotonic())
+    assert s.force_n == 7.0 and drv.counter_repeats == 1 and drv.counter_jumps == 4
 
 
 def test_unknown_ids_counted(link):

@@ -443,6 +443,10 @@ class SocketCanDriver(MotorDriver):
         if st is CounterStatus.JUMP:
             self.counter_jumps += 1
             self.lost_frames += res.lost
+            if not self._checkers[frame.name].tolerated(res):
+                # more lost than tolerated, or an old frame replayed out of order (a 4-bit
+                # counter cannot tell them apart): never use it as fresh data
+                return
         t = self.loop_time(msg.timestamp)
         sig = frame.signals
         if fid == self._tlm_id:
@@ -462,6 +466,8 @@ class SocketCanDriver(MotorDriver):
                 if sig[n]:
                     bits |= 1 << i
             self.status_fault_bits = bits
+            if self.driver_estop and not sig.get("Sts_Flt_EStop", 0):
+                self.driver_estop = False  # DRV_EStop is only sent while active: the status says when it ends
             self.driver_state = DriverState(sig["Sts_DriverState"])
             self.output_enabled = bool(sig["Sts_OutputEnabled"])
             v = int(sig["Sts_ProtocolVersion"])
