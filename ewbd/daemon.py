@@ -74,7 +74,7 @@ def _pctl(values, q) -> float:
 
 def loop_summary(rep: LoopReport, rate_hz: float) -> dict:
     return {"ticks": rep.ticks, "ticks_executed": rep.ticks_executed, "rate_hz": rate_hz,
-            "simulated_s": rep.ticks / rate_hz, "wall_s": rep.wall_s,
+            "simulated_s": rep.ticks / rate_hz, "wall_s": rep.wall_s,  # loop start to log closed
             "realtime_factor": (rep.ticks / rate_hz) / rep.wall_s if rep.wall_s > 0 else float("nan"),
             "overruns": rep.overruns, "skipped_periods": rep.skipped_periods,
             "lateness_us_p50": _pctl(rep.lateness_us, 50), "lateness_us_p99": _pctl(rep.lateness_us, 99),
@@ -179,6 +179,8 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         rep = run_threaded(runner, config, opts.fast, warnings)
     finally:
         stats = safe_close(driver, sink)
+    # the run's own speed: from the loop's start until the last tick is in the file
+    rep.wall_s = time.perf_counter() - runner.wall0_s
     summary = {"backend": opts.backend, "profile": profile.name, "fast": opts.fast,
                "log": str(opts.log_path) if opts.log_path else None, "warnings": warnings,
                "loop": loop_summary(rep, config.loop.rate_hz), "faults": rep.fault_counts,
@@ -254,7 +256,7 @@ def format_summary(summary: dict) -> str:
              f"  loop: lateness p50 {lp['lateness_us_p50']:.1f} us, p99 {lp['lateness_us_p99']:.1f} us, "
              f"max {lp['lateness_us_max']:.1f} us; compute p50 {lp['compute_us_p50']:.1f} us, "
              f"p99 {lp['compute_us_p99']:.1f} us; overruns {lp['overruns']} ({lp['skipped_periods']} periods skipped)",
-             f"  ticks executed {lp['ticks_executed']} of {lp['ticks']}; loop wall time {lp['wall_s']:.3f} s "
+             f"  ticks executed {lp['ticks_executed']} of {lp['ticks']}; wall time loop + log {lp['wall_s']:.3f} s "
              f"({lp['realtime_factor']:.1f}x real time)",
              f"  state at the end: {lp['final_state']}" + (f" ({lp['fault_cause']})" if lp["fault_cause"] else "")]
     lg = summary.get("logger")

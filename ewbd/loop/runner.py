@@ -158,7 +158,7 @@ class LoopRunner:
         ARMED = LoopState.ARMED
         start = clock.now()
         self.start_s = start
-        wall0 = time.perf_counter()
+        wall0 = self.wall0_s = time.perf_counter()
         dl = Deadlines(start, period)
         rep = self.report
         n_ticks = self.n_ticks
