@@ -91,6 +91,7 @@ class ServiceParams(BaseModel):
     socket_group: str | None
     max_clients: int = Field(ge=1)
     client_timeout_s: float = Field(gt=0)
+    max_requests_per_s: float = Field(gt=0, description="all clients together: bounds the server's share of the GIL")
     request_timeout_s: float = Field(gt=0, description="how long a request waits for the loop to apply it")
     min_setpoint_n: float
     max_setpoint_n: float

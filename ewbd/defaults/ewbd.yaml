@@ -91,6 +91,7 @@ service:                         # `ewbd serve` (systemd/ewbd.service), driven w
   socket_group: null             # null: the service's own group
   max_clients: 64
   client_timeout_s: 10.0
+  max_requests_per_s: 1000.0     # all clients together: the server thread's share of the CPU (and the GIL)
   request_timeout_s: 2.0
   min_setpoint_n: 0.0
   max_setpoint_n: 10217.0        # setpoints and profile forces outside are refused

@@ -268,7 +268,8 @@ class Service:
             self._log_opened_s = time.monotonic()
             sv = self.sv
             server = ControlServer(sv.socket, self.handle, mode=sv.socket_mode_bits, group=sv.socket_group,
-                                   max_clients=sv.max_clients, client_timeout_s=sv.client_timeout_s)
+                                   max_clients=sv.max_clients, client_timeout_s=sv.client_timeout_s,
+                                   max_requests_per_s=sv.max_requests_per_s)
             server.start()
             supervisor.start()
             if self.notifier.watchdog_interval_s:
