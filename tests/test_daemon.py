@@ -25,15 +25,9 @@ from ewbd.mcaplog.reader import read_log
 from ewbd.metrics import metrics_of_result
 from ewbd.profiles import step
 from ewbd.safety import Safety
+from tests.test_mcaplog import TOPIC_FIELDS  # the stable topics and fields, one list
 
 EWBD = [sys.executable, "-m", "ewbd"]
-TOPIC_FIELDS = {
-    "/ewb/telemetry": ["current_a", "encoder_counts", "encoder_angle_rad", "force_n", "telemetry_alive_counter"],
-    "/ewb/control": ["setpoint_n", "error_n", "voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated",
-                     "command_alive_counter"],
-    "/ewb/loop": ["tick", "lateness_us", "compute_us", "overruns"],
-    "/ewb/plant": ["x_w_m", "v_w_mps", "theta_m_rad", "omega_m_radps", "i_m_a", "clamp_force_n"],
-}
 
 
 # ---------------------------------------------------------------- loop timing, injected clock

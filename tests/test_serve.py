@@ -17,6 +17,7 @@ import pytest
 from ewbd.ewbctl import main as ewbctl_main
 from ewbd.ewbctl import ControlClient, request
 from ewbd.mcaplog.reader import read_log
+from tests.test_service_notify import _fields
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,7 +37,7 @@ class NotifyListener(threading.Thread):
                 data = self.sock.recv(65536)
             except socket.timeout:
                 continue
-            fields = dict(line.split("=", 1) for line in data.decode().split("\n") if "=" in line)
+            fields = _fields(data)
             self.messages.append((time.time(), fields))
 
     def times(self, key, value=None):
