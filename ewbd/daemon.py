@@ -103,6 +103,27 @@ class _StatusLine(threading.Thread):
         self.stream.write("\n")
 
 
+class _EventPrinter(threading.Thread):
+    """The log line of every event (state changes, warnings, faults), off the loop thread."""
+
+    NAMES = {1: "debug", 2: "info", 3: "warning", 4: "error", 5: "fatal"}
+
+    def __init__(self, q: queue.Queue, stream):
+        super().__init__(name="ewbd-events", daemon=True)
+        self.q, self.stream, self.done = q, stream, threading.Event()
+
+    def run(self) -> None:
+        while True:
+            try:
+                t, level, name, message = self.q.get(timeout=0.1)
+            except queue.Empty:
+                if self.done.is_set():
+                    return
+                continue
+            self.stream.write(f"ewbd: {self.NAMES.get(level, level)}: [{t:9.3f} s] {name}: {message}\n")
+            self.stream.flush()
+
+
 def open_backend(config: EwbdConfig, backend: str, channel: str | None, fast: bool):
     """The driver, opened: raises before anything else starts (missing interface, no heartbeat...)."""
     if backend not in BACKENDS:
@@ -185,7 +206,7 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
                "log": str(opts.log_path) if opts.log_path else None, "warnings": warnings,
                "loop": loop_summary(rep, config.loop.rate_hz), "faults": rep.fault_counts,
                "events": [{"t_s": t - runner.start_s, "level": lv, "name": n, "message": m}
-                          for t, lv, n, m in rep.events if lv >= WARNING or n == "state"][:200]}
+                          for t, lv, n, m in rep.events if lv >= WARNING or n == "state"][-200:]}
     if hasattr(driver, "counters"):
         summary["driver"] = driver.counters()
     if stats is not None:
@@ -228,6 +249,8 @@ def run_threaded(runner: LoopRunner, config, fast: bool, warnings: list[str], on
     viewer = _StatusLine(runner.status, sys.stderr) if runner.status is not None else None
     if viewer:
         viewer.start()
+    printer = _EventPrinter(runner.event_lines, sys.stderr)
+    printer.start()
     loop = threading.Thread(target=body, name="ewbd-loop")
     loop.start()
     try:
@@ -241,6 +264,8 @@ def run_threaded(runner: LoopRunner, config, fast: bool, warnings: list[str], on
         if viewer:
             viewer.done.set()
             viewer.join(1.0)
+        printer.done.set()
+        printer.join(1.0)
     if "error" in result:
         raise result["error"]
     rep = result["report"]

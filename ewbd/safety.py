@@ -55,6 +55,7 @@ class Safety:
         self._prev_angle: float | None = None
         self._prev_time: float | None = None
         self.consecutive_overruns = 0
+        self._umin, self._umax = config.controller.output_min_v, config.controller.output_max_v
 
     # ---------------------------------------------------------------- arming
     def healthy_for_arming(self, sample: TelemetrySample | None, health: DriverHealth) -> str | None:
@@ -132,6 +133,8 @@ class Safety:
     def check_command(self, voltage_v: float) -> tuple[str, str] | None:
         if not math.isfinite(voltage_v):
             return "non_finite", f"non-finite voltage command {voltage_v}"
+        if not self._umin - 1e-9 <= voltage_v <= self._umax + 1e-9:  # the limits hold, whatever computed it
+            return "limit", f"voltage command {voltage_v:.3f} V outside [{self._umin:g}, {self._umax:g}] V"
         return None
 
     def overrun(self, missed: int) -> tuple[str, str] | None:

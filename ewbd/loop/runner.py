@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import queue
+from collections import deque
 import threading
 import time
 from array import array
@@ -18,6 +19,7 @@ from ewbd.loop.cycle import ControlCycle
 from ewbd.safety import LoopState, Safety
 
 NAN = float("nan")
+EVENTS_KEPT = 1000
 _NO_PLANT = (NAN, NAN, NAN, NAN, NAN, NAN)
 _STATS_CAPACITY = 1 << 20  # per-tick timing kept for percentiles (about 17 min at 1 kHz)
 
@@ -57,8 +59,9 @@ class LoopReport:
     final_state: str = "disarmed"
     fault_cause: str | None = None
     stopped_by: str | None = None
-    events: list = field(default_factory=list)
+    events: deque = field(default_factory=lambda: deque(maxlen=EVENTS_KEPT))
     fault_counts: dict = field(default_factory=dict)
+    event_lines_dropped: int = 0
 
 
 class _Ring:
@@ -99,6 +102,7 @@ class LoopRunner:
         self.stop = stop
         self.status = status
         self.requests = requests  # (fn(runner, now_s) -> dict, reply(dict)) pairs, bounded, from other threads
+        self.event_lines: queue.Queue = queue.Queue(maxsize=256)  # read by a printer thread
         self.status_every = max(1, int(round(status_interval_s * rate_hz)))
         self._lat = _Ring(stats_capacity)
         self._comp = _Ring(stats_capacity)
@@ -111,8 +115,14 @@ class LoopRunner:
 
     # --- events (cheap: the sink queues them to the writer process) ---
     def event(self, t_s: float, level: int, name: str, message: str) -> None:
+        """Into the log (/ewb/events), the report (the newest EVENTS_KEPT) and, for the log-line
+        printer thread, a bounded queue (never waits: a full queue drops the line, counted)."""
         self.report.events.append((t_s, level, name, message))
         self.sink.log_event(self.epoch_offset_ns + round(t_s * 1e9), level, name, message)
+        try:
+            self.event_lines.put_nowait((t_s - self.start_s, level, name, message))
+        except queue.Full:
+            self.report.event_lines_dropped += 1
 
     def _safe_state(self) -> None:
         """0 V first, then the output off. Never raises: a dead backend is already safe."""
