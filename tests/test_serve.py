@@ -220,3 +220,23 @@ def test_many_clients_and_a_client_that_never_reads(tmp_path):
     finally:
         rc, err = _stop(proc, listener)
     assert rc == 0, err
+
+
+def test_log_rotation_keeps_within_the_retention(tmp_path):
+    # a retention of ~1 kB: every rotation deletes the older files, the current one stays
+    proc, listener, sock = _start(tmp_path, extra_cfg="  log_keep_gb: 1.0e-6\n")
+    try:
+        seen = []
+        for _ in range(3):
+            old = call(sock, cmd="status")["log_file"]
+            assert call(sock, cmd="log_rotate")["ok"]
+            deadline = time.monotonic() + 10
+            while call(sock, cmd="status")["log_file"] == old and time.monotonic() < deadline:
+                time.sleep(0.1)
+            seen.append(call(sock, cmd="status")["log_file"])
+            time.sleep(0.3)
+        files = sorted(p.name for p in (tmp_path / "logs").glob("ewbd-*.mcap"))
+        assert files == [Path(seen[-1]).name]
+    finally:
+        rc, err = _stop(proc, listener)
+    assert rc == 0, err
