@@ -7,8 +7,6 @@ import sys
 
 from ewbd.errors import EwbdError
 
-RUN_COMMANDS = ("run",)
-
 
 def _config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
@@ -73,6 +71,8 @@ def cmd_run(args) -> int:
     extra = [f"loop.rate_hz={args.rate!r}"] if args.rate is not None else []
     config, raw = _load(args, extra)
     profile = parse_profile(args.profile)
+    if args.duration is not None and not args.duration >= 0:
+        raise _bad(f"--duration {args.duration:g}: must be >= 0 s")
     if args.log == "none":
         log = None
     elif args.log:
@@ -82,7 +82,7 @@ def cmd_run(args) -> int:
         try:
             d.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise _log_error(f"log directory {d}: cannot create ({exc.strerror or exc})")
+            raise _log_error(f"log directory {d}: cannot create ({exc.strerror or exc})") from None
         log = d / f"ewbd-{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}.mcap"
     opts = daemon.RunOptions(backend=args.backend, channel=args.channel, profile=profile, duration_s=args.duration,
                              log_path=log, fast=args.fast, live=sys.stderr.isatty() and not args.json,

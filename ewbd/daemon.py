@@ -5,7 +5,6 @@ then the log file created; a failure at any step leaves nothing behind.
 """
 from __future__ import annotations
 
-import json
 import os
 import platform
 import queue
@@ -24,13 +23,13 @@ from ewbd.config import EwbdConfig
 from ewbd.controller import PID
 from ewbd.drivers import BACKENDS
 from ewbd.engine import n_ticks
-from ewbd.errors import ConfigError, LogPathError, RunFaulted
+from ewbd.errors import ConfigError, LogPathError
 from ewbd.loop.clock import MonotonicClock, SimulatedClock
 from ewbd.loop.cycle import ControlCycle
 from ewbd.loop.realtime import GcGuard, apply_process_settings, apply_thread_settings
 from ewbd.loop.runner import WARNING, LoopReport, LoopRunner, NullSink
 from ewbd.profiles import Profile
-from ewbd.safety import Safety
+from ewbd.safety import DETECTIONS, Safety
 
 
 @dataclass
@@ -204,7 +203,8 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
     rep.wall_s = time.perf_counter() - runner.wall0_s
     summary = {"backend": opts.backend, "profile": profile.name, "fast": opts.fast,
                "log": str(opts.log_path) if opts.log_path else None, "warnings": warnings,
-               "loop": loop_summary(rep, config.loop.rate_hz), "faults": rep.fault_counts,
+               "loop": loop_summary(rep, config.loop.rate_hz),
+               "faults": {kind: rep.fault_counts.get(kind, 0) for kind in DETECTIONS},
                "events": [{"t_s": t - runner.start_s, "level": lv, "name": n, "message": m}
                           for t, lv, n, m in rep.events if lv >= WARNING or n == "state"][-200:]}
     if hasattr(driver, "counters"):

@@ -45,12 +45,11 @@ import argparse
 import math
 import signal
 import sys
-import time
 from typing import Any
 
 from ewbd.drivers.base import DriverState
 from ewbd.errors import ConfigError, EwbdError
-from firmware_protocol import (DRIVER_NODE, CounterStatus, CrcError, LengthError, get_protocol,
+from firmware_protocol import (DRIVER_NODE, CrcError, LengthError, get_protocol,
                                wrap_counts)
 
 EVENT_RESYNC_S = 1.0

@@ -209,7 +209,8 @@ def _check_fault(name, times, summary, log, bus, files, diag, kinds):
     # ---- the daemon's own account: exit status, summary, events
     assert times["daemon_rc"] == 1, (times, diag)
     assert loop["final_state"] == "fault", loop
-    kind = next((k for k in kinds if summary["faults"] == {k: 1}), None)
+    faults = {k: v for k, v in summary["faults"].items() if v}  # every detection has a counter; the non-zero ones
+    kind = next((k for k in kinds if faults == {k: 1}), None)
     assert kind is not None, (summary["faults"], loop["fault_cause"], kinds)
     # the daemon was running all along until the script stopped it (a "backend" fault ends the run)
     assert loop["stopped_by"] == "SIGTERM" or kind == "backend", loop
@@ -229,7 +230,6 @@ def _check_fault(name, times, summary, log, bus, files, diag, kinds):
     assert (ctl["voltage_cmd_v"][after] == 0).all(), ctl["voltage_cmd_v"][after][:20]
     # ---- the bus
     cmds = [(t, f) for t, fid, f in bus if fid == CMD_ID and f not in (None, "crc")]
-    tlm = [(t, f) for t, fid, f in bus if fid == TLM_ID and f not in (None, "crc")]
     driving = [f for t, f in cmds if times["armed"] - 0.5 < t < inj and f.signals["Cmd_OutputEnable"] == 1]
     assert len(driving) >= 0.3 * RATE * INJECT_AFTER_ARMED_S, len(driving)  # it was driving the step
     assert max(abs(f.signals["Cmd_Voltage"]) for f in driving) > 0.5
@@ -357,7 +357,7 @@ def test_flood_of_unknown_ids_no_fault(vcan_env, tmp_path):  # noqa: F811
           f"final state {loop['final_state']}, faults {summary['faults']}, overruns {loop['overruns']}, "
           f"skipped {loop['skipped_periods']}/{loop['ticks']}"
           + (f"\n  driver counters: { {k: v for k, v in drv.items() if v} }" if drv else ""))
-    assert times["daemon_rc"] == 0 and loop["final_state"] == "armed" and summary["faults"] == {}, (summary, diag)
+    assert times["daemon_rc"] == 0 and loop["final_state"] == "armed" and not any(summary["faults"].values()), (summary, diag)
     assert loop["stopped_by"] == "SIGTERM", loop  # it ran through the flood until stopped
     assert not [e for e in log.events if e.level >= 4], log.events
     # the flood was real: thousands of frames/s (UML cannot reach 7,400/s with everything else running)

@@ -12,7 +12,6 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
 
 from ewbd.ewbctl import main as ewbctl_main
 from ewbd.ewbctl import ControlClient, request

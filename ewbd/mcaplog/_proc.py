@@ -10,7 +10,6 @@ import mmap
 import os
 import select
 import signal
-import struct
 import time
 from typing import Any
 
@@ -223,7 +222,6 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
                     if fast is not None:
                         fast.add(enc, np)
                     else:
-                        k = enc.n_topics
                         for i, body in enumerate(encoder.bodies(enc)):
                             w.add_message(
                                 int(enc.chans[i]),
