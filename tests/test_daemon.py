@@ -197,7 +197,10 @@ def test_foxglove_reader_opens_a_daemon_log(fast_full_step):
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_during_real_time_run_leaves_a_complete_file(tmp_path, sig):
     log = tmp_path / "rt.mcap"
-    proc = subprocess.Popen(EWBD + ["--duration", "60", "--log", str(log), "--json"], stdout=subprocess.PIPE,
+    # a 2 kN step: a host stall of ~0.1 s (seen on shared VMs) holds the derivative kick that long, and
+    # at full demand that alone overshoots past safety.max_force_n (a fault, correctly, not this test's point)
+    proc = subprocess.Popen(EWBD + ["--duration", "60", "--profile", "step:2000", "--log", str(log), "--json"],
+                            stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     while (not log.exists() or log.stat().st_size < 20_000) and time.monotonic() < deadline:
@@ -252,3 +255,24 @@ def test_report_of_a_missing_or_bad_file_exits_2(tmp_path):
     junk.write_bytes(b"not an mcap file at all")
     p = _run(["report", str(junk)])
     assert p.returncode == 2 and "Traceback" not in p.stderr
+
+
+def test_model_backend_holds_a_command_only_for_the_watchdog_time():
+    config, _ = load_config()
+    held, cut = ModelDriver(config), ModelDriver(config)
+    for d in (held, cut):
+        d.open()
+        d.enable()
+        d.read(0.0)
+        d.command_voltage(6.0)
+    # 6 V for the 20 periods of can.command_timeout_s (the first command and 19 more), then 0 V,
+    # vs one command and a 100 ms stall
+    for k in range(1, 101):
+        held.read(k * 1e-3)
+        if k < 20:
+            held.command_voltage(6.0)
+        else:
+            held.command_voltage(0.0)
+    cut.read(0.100)
+    assert cut.plant.steps == held.plant.steps == 100
+    np.testing.assert_allclose(cut.plant.x, held.plant.x, rtol=1e-12, atol=1e-15)

@@ -82,7 +82,8 @@ def _ticks_logged(path: Path) -> int:
 def test_kill9_daemon_keeps_the_log_up_to_one_second_before(tmp_path):
     log = tmp_path / "X.mcap"
     err = open(tmp_path / "daemon.err", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "ewbd", "run", "--duration", "60", "--log", str(log)],
+    proc = subprocess.Popen([sys.executable, "-m", "ewbd", "run", "--duration", "60", "--profile", "step:2000",
+                             "--log", str(log)],
                             cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
                             start_new_session=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
     pgid = proc.pid

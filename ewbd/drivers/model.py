@@ -2,7 +2,10 @@
 
 The plant advances in whole periods up to the time given to ``read`` with the last
 commanded voltage held (zero-order hold), so a loop that skips periods still sees a
-plant that kept moving under the old command, as a real one would.
+plant that kept moving under the old command, as a real one would — for at most
+``can.command_timeout_s`` after that command, as the driver's command watchdog allows;
+then 0 V until the next command (unlike the firmware-sim, this backend does not latch a
+fault for it: it is the plant, not the driver's state machine).
 """
 from __future__ import annotations
 
@@ -26,6 +29,8 @@ class ModelDriver(MotorDriver):
         self._enabled = False
         self._last_sample_time = None
         self._t0 = None
+        self._cmd_step = 0
+        self._hold_steps = max(1, int(config.can.command_timeout_s / config.dt_s + 1e-9))
 
     def open(self) -> None:
         self.plant.reset()
@@ -46,6 +51,7 @@ class ModelDriver(MotorDriver):
 
     def command_voltage(self, voltage_v: float) -> None:
         self._voltage = voltage_v
+        self._cmd_step = self.plant.steps
 
     def read(self, now_s: float) -> TelemetrySample:
         plant = self.plant
@@ -54,11 +60,11 @@ class ModelDriver(MotorDriver):
         # whole periods elapsed (floor: a late wake-up within a period adds no step)
         n = int((now_s - self._t0) / self._dt + 1e-6) - plant.steps
         u = self._voltage if self._enabled else 0.0
-        if n == 1:
+        if n == 1 and plant.steps - self._cmd_step < self._hold_steps:
             plant.step(u)
-        else:
+        else:  # a stall: the held command for at most the watchdog's time, then 0 V
             for _ in range(n):
-                plant.step(u)
+                plant.step(u if plant.steps - self._cmd_step < self._hold_steps else 0.0)
         x = plant.x
         r = self.sensors.read(x[2] - plant.theta_rest_rad, x[4], plant.force_n)
         t = self._t0 + plant.steps * self._dt  # on the loop's clock
