@@ -19,6 +19,13 @@ def _load(args, extra: list[str] = ()):  # -> (EwbdConfig, dict)
     return load_config(args.config, list(args.overrides) + list(extra))
 
 
+def _rate_and_duration(args) -> list[str]:
+    """--rate as the override it is (loop.rate_hz); --duration checked before anything is made."""
+    if args.duration is not None and not args.duration >= 0:
+        raise _bad(f"--duration {args.duration:g}: must be >= 0 s")
+    return [f"loop.rate_hz={args.rate!r}"] if args.rate is not None else []
+
+
 def cmd_design(args) -> int:
     from ewbd.design import format_sizing, sizing
     extra = []
@@ -45,10 +52,7 @@ def cmd_simulate(args) -> int:
     from ewbd.engine import simulate
     from ewbd.metrics import format_table, metrics_of_result
     from ewbd.profiles import parse_profile
-    extra = [f"loop.rate_hz={args.rate!r}"] if args.rate is not None else []
-    config, _ = _load(args, extra)
-    if args.duration is not None and args.duration < 0:
-        raise _bad(f"--duration {args.duration:g}: must be >= 0 s")
+    config, _ = _load(args, _rate_and_duration(args))
     profile = parse_profile(args.profile)
     result = simulate(config, profile, args.duration)
     steps = metrics_of_result(result)
@@ -68,11 +72,8 @@ def cmd_run(args) -> int:
     from ewbd import daemon
     from ewbd.errors import RunFaulted
     from ewbd.profiles import parse_profile
-    extra = [f"loop.rate_hz={args.rate!r}"] if args.rate is not None else []
-    config, raw = _load(args, extra)
+    config, raw = _load(args, _rate_and_duration(args))
     profile = parse_profile(args.profile)
-    if args.duration is not None and not args.duration >= 0:
-        raise _bad(f"--duration {args.duration:g}: must be >= 0 s")
     if args.log == "none":
         log = None
     elif args.log:
