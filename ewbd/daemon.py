@@ -283,7 +283,8 @@ def format_summary(summary: dict) -> str:
              f"p99 {lp['compute_us_p99']:.1f} us; overruns {lp['overruns']} ({lp['skipped_periods']} periods skipped)",
              f"  ticks executed {lp['ticks_executed']} of {lp['ticks']}; wall time loop + log {lp['wall_s']:.3f} s "
              f"({lp['realtime_factor']:.1f}x real time)",
-             f"  state at the end: {lp['final_state']}" + (f" ({lp['fault_cause']})" if lp["fault_cause"] else "")]
+             f"  state at the end: {lp['final_state']}" + (f" ({lp['fault_cause']})" if lp["fault_cause"] else "")
+             + "; on exit 0 V commanded, then the output disabled"]
     lg = summary.get("logger")
     if lg:
         lines.append(f"  log: {summary['log']}: {lg['ticks_logged']} ticks, {lg['bytes_written']} bytes, "
