@@ -106,12 +106,14 @@ def cmd_run(args) -> int:
 
 
 def cmd_report(args) -> int:
+    from pathlib import Path
+
     from ewbd.metrics import format_table
     from ewbd.report import load, plot, report_steps
     log = load(args.log)
     steps = report_steps(log)
     if args.plot:
-        plot(log, args.plot)
+        plot(log, args.plot, title=Path(args.log).name)
     if args.json:
         print(json.dumps({"log": args.log, "truncated": log.truncated, "steps": [s.as_dict() for s in steps]},
                          indent=2))

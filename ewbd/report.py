@@ -53,7 +53,7 @@ def report_steps(log) -> list[StepMetrics]:
                         s["motor_speed_radps"], s["saturated"])
 
 
-def plot(log, path: str | Path) -> None:
+def plot(log, path: str | Path, title: str = "") -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -66,6 +66,10 @@ def plot(log, path: str | Path) -> None:
     ax[0].set_ylabel("force [N]")
     ax[0].legend(loc="upper right")
     ax[1].plot(t, s["voltage_cmd_v"], lw=1)
+    sat = np.asarray(s["saturated"], bool)
+    if sat.any():
+        ax[1].plot(t[sat], s["voltage_cmd_v"][sat], "r.", ms=3, label="at the limit")
+        ax[1].legend(loc="upper right")
     ax[1].set_ylabel("voltage cmd [V]")
     ax[2].plot(t, s["current_a"], lw=1)
     ax[2].set_ylabel("current [A]")
@@ -74,7 +78,9 @@ def plot(log, path: str | Path) -> None:
     ax[3].set_xlabel("time since start [s]")
     for a in ax:
         a.grid(True, alpha=0.3)
-    fig.suptitle(f"ewbd run: {Path(getattr(log, 'path', '') or '').name}")
+    meta = log.metadata.get("config", {})
+    profile = meta.get("profile") or meta.get("mode", "")
+    fig.suptitle(f"ewbd: {title}" + (f" ({meta.get('backend', '?')} backend, {profile})" if meta else ""))
     try:
         fig.savefig(path, dpi=110)
     except OSError as exc:
