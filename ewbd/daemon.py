@@ -79,6 +79,9 @@ def loop_summary(rep: LoopReport, rate_hz: float) -> dict:
             "lateness_us_p50": _pctl(rep.lateness_us, 50), "lateness_us_p99": _pctl(rep.lateness_us, 99),
             "lateness_us_max": rep.max_lateness_us, "compute_us_p50": _pctl(rep.compute_us, 50),
             "compute_us_p99": _pctl(rep.compute_us, 99), "read_us_p50": _pctl(rep.read_us, 50),
+            "read_us_p99": _pctl(rep.read_us, 99), "update_us_p50": _pctl(rep.update_us, 50),
+            "update_us_p99": _pctl(rep.update_us, 99), "write_us_p50": _pctl(rep.write_us, 50),
+            "write_us_p99": _pctl(rep.write_us, 99),
             "final_state": rep.final_state, "fault_cause": rep.fault_cause, "stopped_by": rep.stopped_by}
 
 
@@ -280,7 +283,8 @@ def format_summary(summary: dict) -> str:
              + (f", stopped by {lp['stopped_by']}" if lp["stopped_by"] else ""),
              f"  loop: lateness p50 {lp['lateness_us_p50']:.1f} us, p99 {lp['lateness_us_p99']:.1f} us, "
              f"max {lp['lateness_us_max']:.1f} us; compute p50 {lp['compute_us_p50']:.1f} us, "
-             f"p99 {lp['compute_us_p99']:.1f} us; overruns {lp['overruns']} ({lp['skipped_periods']} periods skipped)",
+             f"p99 {lp['compute_us_p99']:.1f} us (read {lp['read_us_p50']:.1f}, update {lp['update_us_p50']:.1f}, "
+             f"write {lp['write_us_p50']:.1f} us p50); overruns {lp['overruns']} ({lp['skipped_periods']} periods skipped)",
              f"  ticks executed {lp['ticks_executed']} of {lp['ticks']}; wall time loop + log {lp['wall_s']:.3f} s "
              f"({lp['realtime_factor']:.1f}x real time)",
              f"  state at the end: {lp['final_state']}" + (f" ({lp['fault_cause']})" if lp["fault_cause"] else "")

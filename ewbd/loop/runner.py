@@ -55,6 +55,8 @@ class LoopReport:
     lateness_us: array = field(default_factory=lambda: array("f"))
     compute_us: array = field(default_factory=lambda: array("f"))
     read_us: array = field(default_factory=lambda: array("f"))
+    update_us: array = field(default_factory=lambda: array("f"))
+    write_us: array = field(default_factory=lambda: array("f"))
     max_lateness_us: float = 0.0
     final_state: str = "disarmed"
     fault_cause: str | None = None
@@ -106,7 +108,9 @@ class LoopRunner:
         self.status_every = max(1, int(round(status_interval_s * rate_hz)))
         self._lat = _Ring(stats_capacity)
         self._comp = _Ring(stats_capacity)
-        self._read = _Ring(stats_capacity)
+        self._read = _Ring(stats_capacity)   # per phase: read (driver), update (safety + PID), write
+        self._upd = _Ring(stats_capacity)
+        self._wr = _Ring(stats_capacity)
         self.report = LoopReport()
         self.tick_count = 0  # read by watchdog monitors: progress of the loop
         self.overruns = 0    # read by status reporters
@@ -165,6 +169,7 @@ class LoopRunner:
         period, offset, with_plant = self.period_s, self.epoch_offset_ns, self.with_plant
         perf = time.perf_counter
         lat_add, comp_add, read_add = self._lat.add, self._comp.add, self._read.add
+        upd_add, wr_add = self._upd.add, self._wr.add
         ARMED = LoopState.ARMED
         start = clock.now()
         self.start_s = start
@@ -208,12 +213,15 @@ class LoopRunner:
                     if fault is not None:
                         self._fault(wake, *fault)
                         armed, u = False, 0.0
+                        tw = perf()
                     else:
+                        tw = perf()
                         cycle.write(u)
                 else:
                     cycle.setpoint_n = cycle.setpoint_at(deadline - start)
                     pid.reset()
                     u = 0.0
+                    tw = perf()
                     driver.command_voltage(0.0)
             except Exception as exc:  # noqa: BLE001
                 self._fault(wake, "backend", f"driver write failed: {exc}")
@@ -234,6 +242,8 @@ class LoopRunner:
             lat_add(late_us)
             comp_add(compute_us)
             read_add((t1 - t0) * 1e6)
+            upd_add((tw - t1) * 1e6)
+            wr_add((t2 - tw) * 1e6)
             if late_us > max_late:
                 max_late = late_us
             self.tick_count = k + 1
@@ -263,6 +273,8 @@ class LoopRunner:
         rep.lateness_us = self._lat.values()
         rep.compute_us = self._comp.values()
         rep.read_us = self._read.values()
+        rep.update_us = self._upd.values()
+        rep.write_us = self._wr.values()
         rep.max_lateness_us = max_late
         rep.final_state = safety.state.value
         rep.fault_cause = safety.fault_cause
