@@ -70,3 +70,16 @@ def test_simulate_command_prints_metrics(capsys):
     d = json.loads(capsys.readouterr().out)
     [s] = d["steps"]
     assert s["direction"] == "apply" and 3 < s["overshoot_pct"] < 7
+
+
+def test_protocol_bus_load_command(capsys):
+    assert main(["protocol", "--bus-load", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    text = json.dumps(report)
+    assert "DRV_Telemetry" in text and "PC_DriverCmd" in text
+    assert main(["protocol", "--bus-load"]) == 0
+    out = capsys.readouterr().out
+    assert "24.35%" in out  # the figure in the README: one command + one telemetry per ms + status
+    assert main(["protocol", "--bus-load", "--rate", "200"]) == 0
+    assert "5.95%" in capsys.readouterr().out
+    assert main(["protocol", "--rate", "0"]) == 2
