@@ -180,7 +180,7 @@ class SocketCanDriver(MotorDriver):
         self.crc_errors = 0
         self.length_errors = 0
         self.counter_repeats = 0     # stale / replayed frames (rejected)
-        self.counter_jumps = 0       # counter advanced by > 1 (accepted, frames lost)
+        self.counter_jumps = 0       # counter advanced by > 1 (one lost frame tolerated; more, or out of order: rejected)
         self.lost_frames = 0
         self.unknown_frames = 0      # IDs the PC does not receive (or remote / extended frames)
         # error frames (linux/can/error.h)
