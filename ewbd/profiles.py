@@ -6,13 +6,13 @@ last the last value holds. ``duration_s`` is the profile's own length.
 """
 from __future__ import annotations
 
-import bisect
 import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
 from ewbd.errors import ProfileError
+from sim_backend.table import piecewise_linear
 
 REFERENCE_FULL_FORCE_N = 10_217.0
 PROGRAMME_FRACTIONS = (0.10, 0.20, 0.40, 0.60, 0.80, 1.00)
@@ -39,15 +39,7 @@ class Profile:
         return self.times_s[-1]
 
     def value(self, t_s: float) -> float:
-        ts = self.times_s
-        j = bisect.bisect_right(ts, t_s)  # first point strictly after t: a jump at t is taken
-        if j == 0:
-            return self.values_n[0]
-        if j == len(ts):
-            return self.values_n[-1]
-        t0, t1 = ts[j - 1], ts[j]
-        v0, v1 = self.values_n[j - 1], self.values_n[j]
-        return v0 + (v1 - v0) * (t_s - t0) / (t1 - t0)
+        return piecewise_linear(self.times_s, self.values_n, t_s)
 
     @property
     def peak_n(self) -> float:

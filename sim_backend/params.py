@@ -10,6 +10,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, conlist, model_validator
 
+from sim_backend.table import piecewise_linear
+
 _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
@@ -69,19 +71,14 @@ class PlantParams(BaseModel):
         """The reference's gear factor N_a (output turns per motor turn)."""
         return 1.0 / self.gear_ratio
 
-    def mu_at(self, t_s: float) -> float:
+    def mu_columns(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The friction table as (times, mus); ((0,), (mu,)) without one."""
         if self.mu_table is None:
-            return self.mu
-        times = [ts for ts, _ in self.mu_table]
-        mus = [m for _, m in self.mu_table]
-        if t_s <= times[0]:
-            return mus[0]
-        if t_s >= times[-1]:
-            return mus[-1]
-        import bisect
-        j = bisect.bisect_right(times, t_s)
-        t0, t1, m0, m1 = times[j - 1], times[j], mus[j - 1], mus[j]
-        return m0 if t1 == t0 else m0 + (m1 - m0) * (t_s - t0) / (t1 - t0)
+            return (0.0,), (self.mu,)
+        return tuple(ts for ts, _ in self.mu_table), tuple(m for _, m in self.mu_table)
+
+    def mu_at(self, t_s: float) -> float:
+        return piecewise_linear(*self.mu_columns(), t_s)
 
     def brake_factor(self, geometry: str | None = None, mu: float | None = None) -> float:
         """Characteristic brake factor C* = 2 mu / (tan(alpha) - mu) / cos(beta)."""

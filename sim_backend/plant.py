@@ -14,6 +14,7 @@ import numpy as np
 
 from sim_backend.model import continuous_model, zoh
 from sim_backend.params import PlantParams
+from sim_backend.table import piecewise_linear
 
 
 class PlantState(NamedTuple):
@@ -54,6 +55,7 @@ class Plant:
         self._a3_a4 = params.lead_m * params.n_a / (2 * math.pi) * math.cos(params.beta_rad)
         self._cache: dict[tuple[float, bool], _Discrete] = {}
         self._mu_varies = params.mu_table is not None
+        self._mu_table = params.mu_columns()  # once: looked up every step when mu varies
         self._mu = params.mu_at(0.0)
         self._contact = self._discrete(self._mu, True)
         self._free = self._discrete(self._mu, False) if params.air_gap_enabled else None
@@ -103,7 +105,7 @@ class Plant:
     def step(self, voltage_v: float) -> float:
         """Apply ``voltage_v`` for one period; return the clamping force at the end of it."""
         if self._mu_varies:
-            mu = self.params.mu_at(self.time_s)
+            mu = piecewise_linear(*self._mu_table, self.time_s)
             if mu != self._mu:
                 self._mu = mu
                 self._contact = self._discrete(mu, True)
