@@ -5,7 +5,6 @@ then the log file created; a failure at any step leaves nothing behind.
 """
 from __future__ import annotations
 
-import os
 import platform
 import queue
 import signal
@@ -23,11 +22,12 @@ from ewbd.config import EwbdConfig
 from ewbd.controller import PID
 from ewbd.drivers import BACKENDS
 from ewbd.engine import n_ticks
-from ewbd.errors import ConfigError, LogPathError
+from ewbd.errors import ConfigError
 from ewbd.loop.clock import MonotonicClock, SimulatedClock
 from ewbd.loop.cycle import ControlCycle
 from ewbd.loop.realtime import GcGuard, apply_process_settings, apply_thread_settings
 from ewbd.loop.runner import WARNING, LoopReport, LoopRunner, NullSink
+from ewbd.mcaplog.writer import check_log_path
 from ewbd.profiles import Profile
 from ewbd.safety import DETECTIONS, Safety
 
@@ -42,17 +42,6 @@ class RunOptions:
     fast: bool = False
     live: bool = False
     config_file: str | None = None
-
-
-def check_log_path(path: Path) -> None:
-    """Refuse an unwritable log path before anything starts."""
-    if path.is_dir():
-        raise LogPathError(f"log file {path}: is a directory")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise LogPathError(f"log file {path}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        raise LogPathError(f"log file {path}: not writable")
 
 
 def _versions() -> dict[str, str]:

@@ -7,17 +7,17 @@ from __future__ import annotations
 
 import atexit
 import mmap
+import os
 import pickle
+import struct
 import subprocess
 import sys
-import os
-import struct
 import tempfile
 import threading
 import time
 import weakref
-from multiprocessing.connection import Connection
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
 
 from . import _ring
@@ -40,6 +40,17 @@ class LoggerStats:
     bytes_written: int = 0
     writer_error: str | None = None
     fast_path: bool = False
+
+
+def check_log_path(path: Path) -> None:
+    """Refuse an unwritable log path without creating anything (callers check before they start)."""
+    if path.is_dir():
+        raise LogPathError(f"log file {path}: is a directory")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise LogPathError(f"log file {path}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise LogPathError(f"log file {path}: not writable")
 
 
 class McapLogger:
@@ -95,9 +106,8 @@ class McapLogger:
         if self._started:
             raise RuntimeError("already started")
         path = self.path
+        check_log_path(path)
         try:
-            if path.is_dir():
-                raise IsADirectoryError(21, "is a directory", str(path))
             existed = path.exists()
             with open(path, "ab"):
                 pass
