@@ -7,6 +7,7 @@ unknown keys, wrong types and out-of-range values raise ``ConfigError`` naming t
 from __future__ import annotations
 
 import copy
+import math
 import re
 from pathlib import Path
 from typing import Any, Literal
@@ -19,7 +20,9 @@ from ewbd.errors import ConfigError, SelfLockingError
 from sim_backend.params import PlantParams, SelfLockingDesign, SensorParams
 
 DEFAULTS_FILE = Path(__file__).with_name("defaults") / "ewbd.yaml"
-_STRICT = ConfigDict(extra="forbid", strict=True, frozen=True)
+# allow_inf_nan=False: a NaN or infinite value is never a setting (the walk in build_config names
+# the key for every section, the plant's and sensors' included)
+_STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 
 
 class RealtimeParams(BaseModel):
@@ -33,10 +36,16 @@ class RealtimeParams(BaseModel):
     cpu_dma_latency_us: int | None = Field(ge=0, description="hold /dev/cpu_dma_latency at this (0: no deep C-states)")
 
 
+MAX_RATE_HZ = 20000.0
+COMMANDS_PER_WATCHDOG = 2  # one lost or late command frame never trips the driver's watchdog
+
+
 class LoopParams(BaseModel):
     model_config = _STRICT
-    rate_hz: float = Field(gt=0, le=20000)
+    rate_hz: float = Field(gt=0, le=MAX_RATE_HZ, description="range: EwbdConfig.rate_range_hz")
     auto_arm: bool = Field(description="`ewbd run` arms by itself once the driver is healthy")
+    arm_after_ticks: int = Field(ge=0, description="arming waits for this many consecutive ticks without an "
+                                 "overrun (0: no wait); auto-arm too")
     realtime: RealtimeParams
     status_interval_s: float = Field(gt=0, description="live status line / notify STATUS period")
 
@@ -145,6 +154,21 @@ class EwbdConfig(BaseModel):
     def dt_s(self) -> float:
         return 1.0 / self.loop.rate_hz
 
+    @property
+    def rate_range_hz(self) -> tuple[float, float]:
+        """Allowed loop.rate_hz: at least two commands within the driver's command watchdog
+        (can.command_timeout_s; the model backend holds a command no longer either), at most MAX_RATE_HZ."""
+        return COMMANDS_PER_WATCHDOG / self.can.command_timeout_s, MAX_RATE_HZ
+
+    @model_validator(mode="after")
+    def _rate_in_range(self) -> "EwbdConfig":
+        lo, hi = self.rate_range_hz
+        if not lo <= self.loop.rate_hz <= hi:
+            raise ValueError(f"loop.rate_hz {self.loop.rate_hz:g}: outside the allowed range {lo:g}..{hi:g} Hz "
+                             f"(at least {COMMANDS_PER_WATCHDOG} commands within can.command_timeout_s "
+                             f"{self.can.command_timeout_s:g} s, the driver's command watchdog)")
+        return self
+
 
 class _Loader(yaml.SafeLoader):
     """YAML 1.1 reads 1e-4 (no dot) as a string; accept it as the float it is."""
@@ -160,13 +184,46 @@ _Loader.add_implicit_resolver(
     list("-+0123456789."))
 
 
+def _check_unique_keys(node: yaml.Node, source: str, path: str = "", seen: set[int] | None = None) -> None:
+    """Refuse a key given twice in one mapping (plain YAML keeps the last one silently)."""
+    seen = set() if seen is None else seen
+    if id(node) in seen:  # an alias: checked where the anchor is
+        return
+    seen.add(id(node))
+    if isinstance(node, yaml.MappingNode):
+        first_line: dict[tuple[str, str], int] = {}
+        for key_node, value_node in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = (key_node.tag, str(key_node.value)) if isinstance(key_node, yaml.ScalarNode) else None
+            name = f"{path}{key_node.value}" if key is not None else path
+            if key is not None:
+                line = key_node.start_mark.line + 1
+                if key in first_line:
+                    raise ConfigError(f"{source}: duplicate key '{name}' at lines {first_line[key]} and {line} "
+                                      "(give each key once)")
+                first_line[key] = line
+            _check_unique_keys(value_node, source, f"{name}.", seen)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _check_unique_keys(item, source, f"{path}{i}.", seen)
+
+
 def parse_yaml(text: str, source: str) -> Any:
+    """The one YAML loader (configs, --set values, profile tables): floats like 1e-4, no duplicate keys."""
+    loader = _Loader(text)
     try:
-        return yaml.load(text, Loader=_Loader)
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_unique_keys(node, source)
+        return loader.construct_document(node)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark else ""
         raise ConfigError(f"{source}:{where} not valid YAML ({getattr(exc, 'problem', exc)})") from None
+    finally:
+        loader.dispose()
 
 
 def default_config_text() -> str:
@@ -224,14 +281,29 @@ def _describe(err: dict, data: dict) -> str:
         return f"config key '{loc}': missing"
     value = err.get("input")
     msg = re.sub(r"^Value error, ", "", msg)
-    if err["loc"] and kind.startswith("value_error"):
-        return f"config section '{loc}': {msg}"
+    if kind.startswith("value_error"):  # a model's own check: its message names the keys
+        return f"config section '{loc}': {msg}" if err["loc"] else msg
     return f"config key '{loc}': {msg} (got {value!r})"
+
+
+def _first_non_finite(node: Any, path: str = "") -> tuple[str, float] | None:
+    """The first NaN or infinite float in the merged config, with its dotted key."""
+    if isinstance(node, float) and not math.isfinite(node):
+        return path.rstrip("."), node
+    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
+    for k, v in items:
+        found = _first_non_finite(v, f"{path}{k}.")
+        if found is not None:
+            return found
+    return None
 
 
 def build_config(data: Any, source: str = "config") -> EwbdConfig:
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping of sections (plant, controller, loop, ...)")
+    bad = _first_non_finite(data)
+    if bad is not None:
+        raise ConfigError(f"config key '{bad[0]}': must be a finite number (got {bad[1]!r})")
     try:
         return EwbdConfig.model_validate(data)
     except SelfLockingDesign as exc:

@@ -22,11 +22,13 @@ Method = Literal["forward_euler", "backward_euler", "tustin"]
 
 
 class ControllerParams(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    # finite only: a NaN or infinite gain or limit would pass every comparison below and fault at the first tick
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 
-    kp: float = Field(description="V/N")
-    ki: float = Field(description="V/(N s)")
-    kd: float = Field(description="V s/N")
+    # gains >= 0: a negative gain is positive feedback (the loop runs away)
+    kp: float = Field(ge=0, description="V/N")
+    ki: float = Field(ge=0, description="V/(N s)")
+    kd: float = Field(ge=0, description="V s/N")
     tf: float = Field(ge=0, description="derivative filter time constant, s")
     integral_method: Method
     derivative_method: Method
