@@ -3,9 +3,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from pathlib import Path
 
 from ewbd.errors import EwbdError
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """A usage error is one line and exit 2, like every other bad input (not argparse's usage block)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _config_args(p: argparse.ArgumentParser) -> None:
@@ -19,11 +28,17 @@ def _load(args, extra: list[str] = ()):  # -> (EwbdConfig, dict)
     return load_config(args.config, list(args.overrides) + list(extra))
 
 
-def _rate_and_duration(args) -> list[str]:
-    """--rate as the override it is (loop.rate_hz); --duration checked before anything is made."""
-    if args.duration is not None and not args.duration >= 0:
-        raise _bad(f"--duration {args.duration:g}: must be >= 0 s")
+def _rate(args) -> list[str]:
+    """--rate as the override it is (loop.rate_hz: its range is the config's)."""
     return [f"loop.rate_hz={args.rate!r}"] if args.rate is not None else []
+
+
+def _checked_ticks(args, config, profile, *, in_memory: bool = False) -> int:
+    """The run's length (--duration, else the profile's) within its bounds, before anything is made."""
+    from ewbd.engine import checked_ticks
+    if args.duration is None:
+        return checked_ticks(profile.duration_s, config.loop.rate_hz, f"profile {profile.name}", in_memory=in_memory)
+    return checked_ticks(args.duration, config.loop.rate_hz, f"--duration {args.duration:g}", in_memory=in_memory)
 
 
 def cmd_design(args) -> int:
@@ -52,8 +67,9 @@ def cmd_simulate(args) -> int:
     from ewbd.engine import simulate
     from ewbd.metrics import format_table, metrics_of_result
     from ewbd.profiles import parse_profile
-    config, _ = _load(args, _rate_and_duration(args))
+    config, _ = _load(args, _rate(args))
     profile = parse_profile(args.profile)
+    _checked_ticks(args, config, profile, in_memory=True)
     result = simulate(config, profile, args.duration)
     steps = metrics_of_result(result)
     if args.json:
@@ -65,40 +81,61 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _make_dirs(d: Path) -> list[Path]:
+    """mkdir -p; returns the directories it created, deepest first (to remove them again)."""
+    missing = [p for p in (d, *d.parents) if not p.exists()]
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _remove_empty(missing)
+        raise _log_error(f"log directory {d}: cannot create ({exc.strerror or exc})") from None
+    return missing
+
+
+def _remove_empty(dirs: list[Path]) -> None:
+    for p in dirs:
+        try:
+            p.rmdir()  # only if empty
+        except OSError:
+            return
+
+
 def cmd_run(args) -> int:
-    from pathlib import Path
     from datetime import datetime, timezone
 
     from ewbd import daemon
     from ewbd.errors import RunFaulted
     from ewbd.profiles import parse_profile
-    config, raw = _load(args, _rate_and_duration(args))
+    config, raw = _load(args, _rate(args))
     profile = parse_profile(args.profile)
+    _checked_ticks(args, config, profile)
+    created: list[Path] = []
     if args.log == "none":
         log = None
     elif args.log:
         log = Path(args.log)
     else:
         d = Path(config.logging.directory)
-        try:
-            d.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise _log_error(f"log directory {d}: cannot create ({exc.strerror or exc})") from None
+        created = _make_dirs(d)
         log = d / f"ewbd-{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}.mcap"
     opts = daemon.RunOptions(backend=args.backend, channel=args.channel, profile=profile, duration_s=args.duration,
                              log_path=log, fast=args.fast, live=sys.stderr.isatty() and not args.json,
-                             config_file=args.config)
-    summary = daemon.run(config, raw, opts)
+                             config_file=args.config, overwrite=args.overwrite)
+    try:
+        summary = daemon.run(config, raw, opts)
+    finally:
+        _remove_empty(created)  # a run refused before its log was created leaves no directory either
     if log is not None and summary.get("logger", {}).get("ticks_logged"):
         from ewbd.report import load, report_steps
-        summary["steps"] = [s.as_dict() for s in report_steps(load(log))]
+        steps = report_steps(load(log))
+        summary["steps"] = [s.as_dict() for s in steps]
     if args.json:
         print(json.dumps(summary, indent=2, default=float))
     else:
-        from ewbd.metrics import StepMetrics, format_table
+        from ewbd.metrics import format_table
         print(daemon.format_summary(summary))
         if "steps" in summary:
-            print(format_table([StepMetrics(**s) for s in summary["steps"]]))
+            print(format_table([s.metrics for s in steps], notes=[s.note for s in steps]))
     if summary["loop"]["final_state"] == "fault":
         print(f"ewbd: error: run ended in fault: {summary['loop']['fault_cause']}", file=sys.stderr)
         return RunFaulted.exit_code
@@ -106,21 +143,17 @@ def cmd_run(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from pathlib import Path
-
-    from ewbd.metrics import format_table
-    from ewbd.report import load, plot, report_steps
+    from ewbd.report import check_plot_path, format_report, load, plot, report, report_steps
+    if args.plot:
+        check_plot_path(args.plot)  # before reading: a bad --plot costs nothing and writes nothing
     log = load(args.log)
-    steps = report_steps(log)
+    rep = report(log, args.log)
     if args.plot:
         plot(log, args.plot, title=Path(args.log).name)
     if args.json:
-        print(json.dumps({"log": args.log, "truncated": log.truncated, "steps": [s.as_dict() for s in steps]},
-                         indent=2))
+        print(json.dumps(rep, indent=2))
     else:
-        if log.truncated:
-            print(f"note: {args.log} is truncated (read up to the last complete chunk)")
-        print(format_table(steps))
+        print(format_report(rep, report_steps(log)))
     return 0
 
 
@@ -129,7 +162,9 @@ def cmd_serve(args) -> int:
     from ewbd.service.serve import Service
     if args.config is None:
         args.config = DEFAULT_CONFIG
-    config, raw = _load(args)
+    # the socket: --socket, else $EWBD_SOCKET (as ewbctl), else service.socket
+    socket_path = args.socket or os.environ.get("EWBD_SOCKET")
+    config, raw = _load(args, [f"service.socket={json.dumps(socket_path)}"] if socket_path else [])
     svc = Service(config, raw, args.backend or config.service.backend, args.channel, args.config)
     result = svc.serve()
     print(f"ewbd serve: stopped ({result['stopped_by'] or 'end'}), state {result['final_state']}, "
@@ -150,6 +185,8 @@ def cmd_protocol(args) -> int:
     if args.bus_load:
         report = bus_load_report(rate_hz=rate, bitrate=bitrate)
         print(json.dumps(report, indent=2) if args.json else format_bus_load(report))
+        for w in report["warnings"]:
+            print(f"ewbd: warning: {w}", file=sys.stderr)
     else:
         print(f"protocol version {proto.version}, {proto.bus_type} at {proto.bitrate} bit/s, "
               f"DBC {proto.dbc_path if hasattr(proto, 'dbc_path') else 'firmware_protocol/ewb.dbc'}")
@@ -170,7 +207,7 @@ def _bad(message: str) -> EwbdError:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ewbd", description="Electronic wedge brake rig controller daemon")
+    parser = OneLineParser(prog="ewbd", description="Electronic wedge brake rig controller daemon")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("design", help="sizing of the EWB (reference section 4) and the plant's model")
@@ -191,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="step:10217", metavar="SPEC",
                    help="step:FORCE_N[@T_S] | programme | FILE.yaml (default: step:10217)")
     p.add_argument("--log", metavar="FILE.mcap", help="MCAP log (default: logging.directory/ewbd-<UTC>.mcap; none: no log)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --log file (refused otherwise)")
     p.add_argument("--fast", action="store_true", help="simulated clock, as fast as possible (model backend only)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=cmd_run)
@@ -199,12 +237,14 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     p.add_argument("--backend", help="overrides service.backend")
     p.add_argument("--channel", help="CAN interface (default: can.channel, else can0/vcan0)")
+    p.add_argument("--socket", metavar="PATH",
+                   help="control socket (sets service.socket; default: $EWBD_SOCKET, else the config's)")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("report", help="step metrics of a logged run; --plot draws it")
     p.add_argument("log", metavar="LOG.mcap")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--plot", metavar="FILE.png")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the run (.png, .svg, .pdf, ...: matplotlib's formats)")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("protocol", help="the CAN protocol (from the DBC): frames, --bus-load")

@@ -21,7 +21,7 @@ from ewbd import __version__
 from ewbd.config import EwbdConfig
 from ewbd.controller import PID
 from ewbd.drivers import BACKENDS
-from ewbd.engine import n_ticks
+from ewbd.engine import checked_ticks, n_ticks
 from ewbd.errors import ConfigError
 from ewbd.loop.clock import MonotonicClock, SimulatedClock
 from ewbd.loop.cycle import ControlCycle
@@ -42,6 +42,7 @@ class RunOptions:
     fast: bool = False
     live: bool = False
     config_file: str | None = None
+    overwrite: bool = False  # replace an existing log file (--overwrite); refused otherwise
 
 
 def _versions() -> dict[str, str]:
@@ -168,12 +169,12 @@ def safe_close(driver, sink) -> object:
 
 def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
     """Run the daemon; returns the summary (its loop.final_state tells whether it ended in a fault)."""
-    if opts.duration_s is not None and not opts.duration_s >= 0:
-        raise ConfigError(f"--duration {opts.duration_s}: must be >= 0 s")
-    if opts.log_path is not None:
-        check_log_path(opts.log_path)
     profile = opts.profile
     duration = profile.duration_s if opts.duration_s is None else opts.duration_s
+    checked_ticks(duration, config.loop.rate_hz,
+                  f"profile {profile.name}" if opts.duration_s is None else f"--duration {duration:g}")
+    if opts.log_path is not None:
+        check_log_path(opts.log_path, overwrite=opts.overwrite)
     warnings = list(config.plant.warnings())
     driver = open_backend(config, opts.backend, opts.channel, opts.fast)
     sink = NullSink()

@@ -1,7 +1,11 @@
 """``ewbctl``: talk to ``ewbd serve`` over its control socket.
 
     ewbctl [--socket PATH] [--json] [--timeout S] COMMAND ...
-    commands: status | arm | disarm | reset | stop | setpoint N | run PROFILE | log rotate | set KEY VALUE
+    commands: status | arm | disarm | estop | reset | stop | setpoint N | run PROFILE | log rotate | set KEY VALUE
+
+``estop`` sends ``{"cmd": "estop"}``: the daemon never refuses it (it bypasses the request
+queue), sends PC_EStop and puts the loop in the safe state within one tick, latched as a
+fault until ``reset``. ``--timeout S`` is the reply timeout, more than 0 and at most 3600 s.
 
 PROFILE is ``step:FORCE_N[@T_S]``, ``programme``, or a YAML file that ewbctl reads itself
 and sends as ``{"points": ...}`` (the daemon never opens a client's path).
@@ -165,16 +169,36 @@ def _finite(text: str) -> float:
     return x
 
 
+MAX_TIMEOUT_S = 3600.0  # the socket's timeout must fit the platform's time_t; an hour is plenty for a reply
+
+
+def _timeout(text: str) -> float:
+    x = _finite(text)
+    if not 0 < x <= MAX_TIMEOUT_S:
+        raise argparse.ArgumentTypeError(f"{text!r} is not within (0, {MAX_TIMEOUT_S:g}] s")
+    return x
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """A usage error is one line and exit 2 (not argparse's usage block)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ewbctl", description="Control a running `ewbd serve` over its socket.")
+    p = _OneLineParser(prog="ewbctl", description="Control a running `ewbd serve` over its socket.")
     p.add_argument("--socket", metavar="PATH", default=os.environ.get("EWBD_SOCKET") or DEFAULT_SOCKET,
                    help=f"control socket (default: $EWBD_SOCKET or {DEFAULT_SOCKET})")
     p.add_argument("--json", action="store_true", help="print the raw JSON reply")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="reply timeout in seconds (default 5)")
+    p.add_argument("--timeout", type=_timeout, default=5.0, metavar="S",
+                   help="reply timeout in seconds, in (0, 3600] (default 5)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sub.add_parser("status", help="state, setpoint, force, loop figures")
     sub.add_parser("arm", help="arm (the loop checks the driver is healthy)")
     sub.add_parser("disarm", help="to the safe state: 0 V, output disabled")
+    sub.add_parser("estop", help="emergency stop: PC_EStop, safe state within one tick, latched until reset; "
+                                 "never refused")
     sub.add_parser("reset", help="clear a latched fault (disarmed afterwards)")
     sub.add_parser("stop", help="stop the running profile (setpoint to 0 N)")
     s = sub.add_parser("setpoint", help="hold a constant force setpoint")

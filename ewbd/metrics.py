@@ -125,19 +125,22 @@ _COLUMNS = [("step", "{:>9}"), ("from N", "{:>8.0f}"), ("to N", "{:>8.0f}"), ("r
             ("I pk A", "{:>7.2f}"), ("V pk V", "{:>7.2f}"), ("limit", "{:>5}")]
 
 
-def format_table(steps: list[StepMetrics]) -> str:
+def format_table(steps: list[StepMetrics], notes: list[str] | None = None) -> str:
+    """The step table; ``notes`` (one per step, e.g. the report's "ended by a fault") as a last column."""
     def ms(x):
         return "-" if x is None else f"{x * 1e3:.1f}"
+    notes = list(notes) if notes is not None else [""] * len(steps)
     lines = []
     for title, kind in (("apply steps", "apply"), ("release steps", "release")):
-        rows = [s for s in steps if s.direction == kind]
+        rows = [(s, note) for s, note in zip(steps, notes) if s.direction == kind]
         if not rows:
             continue
         lines.append(f"{title}:")
-        lines.append(" ".join(f"{h:>{len(f.format(0) if 'f' in f else f.format(''))}}" for h, f in _COLUMNS))
-        for s in rows:
+        lines.append(" ".join(f"{h:>{len(f.format(0) if 'f' in f else f.format(''))}}" for h, f in _COLUMNS)
+                     + ("  note" if any(notes) else ""))
+        for s, note in rows:
             vals = [f"{s.t_step_s:.3f}s", s.from_n, s.to_n, ms(s.rise_time_s), s.overshoot_pct, ms(s.settling_time_s),
                     s.steady_state_error_n, s.peak_motor_speed_radps, s.peak_current_a, s.peak_voltage_v,
                     "yes" if s.voltage_limit_reached else "no"]
-            lines.append(" ".join(f.format(v) for (_, f), v in zip(_COLUMNS, vals)))
+            lines.append((" ".join(f.format(v) for (_, f), v in zip(_COLUMNS, vals)) + (f"  {note}" if note else "")))
     return "\n".join(lines) if lines else "no steps in the setpoint"

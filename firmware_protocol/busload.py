@@ -16,6 +16,10 @@ from typing import Any
 
 from .codec import NOMINAL_RATE_HZ, Protocol, get_protocol
 
+#: The design target for the cyclic load (README: <= 30 %): headroom for event frames, error
+#: frames and retransmissions; above 100 % the frames cannot all be sent.
+TARGET_LOAD_PERCENT = 30.0
+
 
 def worst_case_frame_bits(dlc: int) -> int:
     if not 0 <= dlc <= 8:
@@ -53,15 +57,31 @@ def bus_load_report(rate_hz: float = NOMINAL_RATE_HZ, bitrate: int = 1_000_000,
             "event_max_frames_per_s": event_fps,
             "senders": list(spec.senders),
         })
+    load = 100.0 * total / bitrate
+    worst = 100.0 * (total + worst_extra) / bitrate
     return {
+        "warnings": load_warnings(load, worst, rate_hz, bitrate),
         "rate_hz": float(rate_hz),
         "bitrate": int(bitrate),
         "frames": frames,
         "total_bits_per_s": total,
-        "load_percent": 100.0 * total / bitrate,
+        "load_percent": load,
         "worst_bits_per_s": total + worst_extra,
-        "worst_load_percent": 100.0 * (total + worst_extra) / bitrate,
+        "worst_load_percent": worst,
     }
+
+
+def load_warnings(load_percent: float, worst_percent: float, rate_hz: float, bitrate: int) -> list[str]:
+    """What is wrong with a load: beyond the bus capacity, or beyond the design target."""
+    at = f"at {rate_hz:g} Hz on {bitrate / 1e6:g} Mbit/s"
+    if load_percent > 100.0:
+        return [f"bus load {load_percent:.2f} % {at} exceeds the bus capacity (100 %): the cyclic frames "
+                "cannot all be sent; lower the rate"]
+    if worst_percent > 100.0:
+        return [f"worst-case bus load {worst_percent:.2f} % {at} (with the event frames) exceeds the bus capacity"]
+    if load_percent > TARGET_LOAD_PERCENT:
+        return [f"bus load {load_percent:.2f} % {at} is above the {TARGET_LOAD_PERCENT:g} % target"]
+    return []
 
 
 def format_bus_load(report: dict[str, Any]) -> str:

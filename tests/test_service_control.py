@@ -197,10 +197,11 @@ def test_raw_bad_requests(server, daemon) -> None:
         s.connect(server.address)
         s.sendall(b'{"cmd": "arm"\n[1, 2]\n"arm"\n{"cmd": "setpoint", "value": NaN}\n\n')
         f = s.makefile("rb")
-        replies = [json.loads(f.readline()) for _ in range(4)]
+        replies = [json.loads(f.readline()) for _ in range(5)]
     assert all(r["ok"] is False for r in replies)
     assert "malformed JSON" in replies[0]["error"] and "JSON object" in replies[1]["error"]
     assert "JSON object" in replies[2]["error"] and "NaN" in replies[3]["error"]
+    assert "empty request line" in replies[4]["error"]  # every line gets a reply, an empty one too
     assert daemon.handled == handled  # the handler never saw them
     for req in ({"cmd": "launch"}, {"cmd": 3}, {}, {"cmd": "setpoint", "value": True},
                 {"cmd": "setpoint", "value": "5000"}, {"cmd": "setpoint"}, {"cmd": "arm", "force": 1},
@@ -212,7 +213,7 @@ def test_raw_bad_requests(server, daemon) -> None:
         rep = ewbctl.request(server.address, req)
         assert rep["ok"] is False and rep["error"], req
     assert _snapshot(daemon) == before
-    assert server.stats.bad_requests == 4
+    assert server.stats.bad_requests == 5
 
 
 def test_usage_and_connection_errors(tmp_path, capsys) -> None:

@@ -42,10 +42,14 @@ class LoggerStats:
     fast_path: bool = False
 
 
-def check_log_path(path: Path) -> None:
-    """Refuse an unwritable log path without creating anything (callers check before they start)."""
+def check_log_path(path: Path, *, overwrite: bool = True) -> None:
+    """Refuse an unwritable log path without creating anything (callers check before they start).
+
+    ``overwrite=False``: an existing file is refused too (`ewbd run` without --overwrite)."""
     if path.is_dir():
         raise LogPathError(f"log file {path}: is a directory")
+    if not overwrite and (path.exists() or path.is_symlink()):
+        raise LogPathError(f"log file {path}: exists (not overwritten; give --overwrite to replace it)")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise LogPathError(f"log file {path}: directory {parent} does not exist")

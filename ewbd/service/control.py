@@ -1,7 +1,7 @@
 """The control socket: a Unix stream socket served by one thread (selectors, non-blocking).
 
 Line-delimited JSON: one request object per line in, one reply object per line out, in
-order. The handler (the daemon's: validate, hand to the loop through a bounded queue)
+order (an empty line too gets an error reply). The handler (the daemon's: validate, hand to the loop through a bounded queue)
 runs in the server thread and must not block.
 
 Nothing a client does can stall the server or another client:
@@ -398,10 +398,12 @@ class ControlServer:
                 self.stats.dropped_long_line += 1
                 continue
             line = line.strip()
-            if not line:
-                continue
             done += 1
-            c.outbuf += self._reply(line)
+            if not line:  # answered like any bad request: every line gets exactly one reply
+                self.stats.bad_requests += 1
+                c.outbuf += _dumps({"ok": False, "error": "empty request line (expected one JSON object per line)"})
+            else:
+                c.outbuf += self._reply(line)
             if len(c.outbuf) > self.max_reply_backlog_bytes:
                 break
         del buf[:start]
