@@ -138,6 +138,55 @@ class DesignParams(BaseModel):
     apply_time_s: float = Field(gt=0)
 
 
+class TuningBounds(BaseModel):
+    """Search ranges [min, max] of the tuned controller keys (kp, ki, kd, tf searched on a log scale)."""
+
+    model_config = _STRICT
+    kp: conlist(float, min_length=2, max_length=2)
+    ki: conlist(float, min_length=2, max_length=2)
+    kd: conlist(float, min_length=2, max_length=2)
+    tf: conlist(float, min_length=2, max_length=2)
+    setpoint_weight: conlist(float, min_length=2, max_length=2)
+
+    @model_validator(mode="after")
+    def _check(self) -> "TuningBounds":
+        for key in ("kp", "ki", "kd", "tf"):
+            lo, hi = getattr(self, key)
+            if not 0 < lo < hi:
+                raise ValueError(f"{key}: needs 0 < min < max (searched on a log scale)")
+        lo, hi = self.setpoint_weight
+        if not 0 <= lo < hi:
+            raise ValueError("setpoint_weight: needs 0 <= min < max")
+        return self
+
+
+class TuningParams(BaseModel):
+    """`ewbd tune` (targets, bounds, search effort) and `ewbd robustness` (its friction set)."""
+
+    model_config = _STRICT
+    mu: conlist(float, min_length=1) = Field(description="friction values of a tuning; several: robust (worst case)")
+    geometries: list[Literal["optimized", "normal"]] | None = Field(description="null: plant.geometry")
+    robustness_mu: conlist(float, min_length=1)
+    objective: Literal["itae", "iae", "settling"]
+    structure: Literal["pid", "2dof"]
+    step_force_n: float = Field(gt=0, description="the full-demand step the targets apply to")
+    hold_s: float = Field(gt=0, description="simulated time after the step")
+    max_overshoot_pct: float = Field(ge=0)
+    max_rise_time_s: float = Field(gt=0)
+    max_settling_time_s: float | None = Field(gt=0, description="2 % band; null: not a constraint")
+    max_steady_state_error_pct: float = Field(gt=0, description="|sse| over the last 10 % of the hold, % of the step")
+    max_voltage_v: float = Field(gt=0, description="|command| bound for the full step (limiting allowed)")
+    max_time_at_limit_s: float | None = Field(ge=0, description="null: any time at the limit is allowed")
+    min_gain_margin_db: float
+    min_phase_margin_deg: float
+    bounds: TuningBounds
+    generations: int = Field(ge=1, description="differential evolution: generations ...")
+    population: int = Field(ge=5, description="... and candidates per generation")
+    local_evaluations: int = Field(ge=0, description="Nelder-Mead refinement of the best (0: none)")
+    seed: int
+    workers: int | None = Field(ge=1, description="processes; null: one per CPU")
+
+
 class EwbdConfig(BaseModel):
     model_config = _STRICT
     plant: PlantParams
@@ -149,6 +198,7 @@ class EwbdConfig(BaseModel):
     safety: SafetyParams
     service: ServiceParams
     design: DesignParams
+    tuning: TuningParams
 
     @property
     def dt_s(self) -> float:

@@ -29,7 +29,9 @@ from ewbd.loop.realtime import GcGuard, apply_process_settings, apply_thread_set
 from ewbd.loop.runner import WARNING, LoopReport, LoopRunner, NullSink
 from ewbd.mcaplog.writer import check_log_path
 from ewbd.profiles import Profile
-from ewbd.safety import DETECTIONS, Safety
+from ewbd.errors import ProfileError
+from ewbd.safety import DETECTIONS, Safety, check_timeouts_fit_rate
+from ewbd.service.notify import LoopNotifier, Notifier
 
 
 @dataclass
@@ -96,23 +98,52 @@ class _StatusLine(threading.Thread):
 
 
 class _EventPrinter(threading.Thread):
-    """The log line of every event (state changes, warnings, faults), off the loop thread."""
+    """The log line of every event (state changes, warnings, faults), off the loop thread.
+
+    Overruns are summarized: at most one line per ``overrun_interval_s`` with the count since
+    the previous line (the /ewb/events channel and the counters keep every one)."""
 
     NAMES = {1: "debug", 2: "info", 3: "warning", 4: "error", 5: "fatal"}
 
-    def __init__(self, q: queue.Queue, stream):
+    def __init__(self, q: queue.Queue, stream, overrun_interval_s: float = 1.0):
         super().__init__(name="ewbd-events", daemon=True)
         self.q, self.stream, self.done = q, stream, threading.Event()
+        self.overrun_interval_s = overrun_interval_s
+        self._overruns: list[tuple[float, str]] = []  # (run time, message) since the last line
+        self._overrun_line_s = -float("inf")            # run time of the last overrun line
+
+    def _line(self, t: float, level: int, name: str, message: str) -> None:
+        self.stream.write(f"ewbd: {self.NAMES.get(level, level)}: [{t:9.3f} s] {name}: {message}\n")
+
+    def _flush_overruns(self, t: float) -> None:
+        n = len(self._overruns)
+        if n == 1:
+            self._line(self._overruns[0][0], 3, "overrun", self._overruns[0][1])
+        elif n > 1:
+            t0 = self._overruns[0][0]
+            self._line(t, 3, "overrun", f"{n} overruns in the last {t - t0:.1f} s (latest: {self._overruns[-1][1]})")
+        self._overruns.clear()
+        self._overrun_line_s = t
 
     def run(self) -> None:
         while True:
             try:
                 t, level, name, message = self.q.get(timeout=0.1)
             except queue.Empty:
+                if self._overruns and self._overruns[-1][0] - self._overrun_line_s >= self.overrun_interval_s:
+                    self._flush_overruns(self._overruns[-1][0])
+                    self.stream.flush()
                 if self.done.is_set():
+                    self._flush_overruns(self._overruns[-1][0] if self._overruns else 0.0)
+                    self.stream.flush()
                     return
                 continue
-            self.stream.write(f"ewbd: {self.NAMES.get(level, level)}: [{t:9.3f} s] {name}: {message}\n")
+            if name == "overrun":
+                self._overruns.append((t, message))
+                if t - self._overrun_line_s >= self.overrun_interval_s:
+                    self._flush_overruns(t)
+            else:
+                self._line(t, level, name, message)
             self.stream.flush()
 
 
@@ -123,6 +154,8 @@ def open_backend(config: EwbdConfig, backend: str, channel: str | None, fast: bo
     cls = BACKENDS[backend]
     if fast and not cls.supports_fast:
         raise ConfigError(f"--fast needs a backend with a simulated clock (sim), not {backend}")
+    if cls.on_bus:
+        check_timeouts_fit_rate(config)
     driver = cls(config, channel=channel)
     driver.open()
     return driver
@@ -143,16 +176,32 @@ def new_logger(path: Path, config: EwbdConfig, raw_config: dict, pid: PID, drive
                       max_queued_batches=config.logging.max_queued_batches)
 
 
-def make_runner(config: EwbdConfig, driver, pid: PID, setpoint_at, *, fast: bool, n_ticks: int | None, sink,
-                auto_arm: bool, live: bool, requests: "queue.Queue | None" = None) -> LoopRunner:
+def make_runner(config: EwbdConfig, driver, pid: PID, programme: Profile | None, *, fast: bool,
+                n_ticks: int | None, sink, auto_arm: bool, live: bool,
+                requests: "queue.Queue | None" = None) -> LoopRunner:
+    """The loop on this driver; ``programme`` (`ewbd run`'s profile) starts when auto-arm arms."""
     clock = SimulatedClock() if fast else MonotonicClock()
     # log_time = epoch at start + loop-clock time since start: never jumps
     epoch_offset_ns = time.time_ns() - int(clock.now() * 1e9)
-    return LoopRunner(cycle=ControlCycle(driver, pid, setpoint_at), safety=Safety(config, on_bus=driver.on_bus),
+    return LoopRunner(cycle=ControlCycle(driver, pid, _zero), safety=Safety(config, on_bus=driver.on_bus),
                       clock=clock, rate_hz=config.loop.rate_hz, n_ticks=n_ticks, sink=sink,
                       epoch_offset_ns=epoch_offset_ns, auto_arm=auto_arm, with_plant=driver.plant_state() is not None,
                       stop=threading.Event(), status=queue.Queue(maxsize=1) if live else None,
-                      status_interval_s=config.loop.status_interval_s, requests=requests)
+                      status_interval_s=config.loop.status_interval_s, requests=requests,
+                      programme=programme, arm_after_ticks=config.loop.arm_after_ticks)
+
+
+def _zero(_t_s: float) -> float:
+    return 0.0
+
+
+def check_profile_limits(profile: Profile, config: EwbdConfig) -> None:
+    """`ewbd run` bounds its profile as the service bounds a client's (service.min/max_setpoint_n)."""
+    from ewbd.service.protocol import RequestError, check_profile_forces
+    try:
+        check_profile_forces(profile, config.service)
+    except RequestError as exc:
+        raise ProfileError(f"{exc} (service.min_setpoint_n, service.max_setpoint_n)") from None
 
 
 def safe_close(driver, sink) -> object:
@@ -164,12 +213,13 @@ def safe_close(driver, sink) -> object:
         pass
     finally:
         driver.close()
-    return sink.close() if hasattr(sink, "close") else None
+    return sink.close()
 
 
 def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
     """Run the daemon; returns the summary (its loop.final_state tells whether it ended in a fault)."""
     profile = opts.profile
+    check_profile_limits(profile, config)
     duration = profile.duration_s if opts.duration_s is None else opts.duration_s
     checked_ticks(duration, config.loop.rate_hz,
                   f"profile {profile.name}" if opts.duration_s is None else f"--duration {duration:g}")
@@ -186,10 +236,17 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
                               run_info={"backend": opts.backend, "profile": profile.name,
                                         "duration_s": repr(duration), "fast": str(opts.fast)})
             sink.start()
-        runner = make_runner(config, driver, pid, profile.value, fast=opts.fast,
+        runner = make_runner(config, driver, pid, profile, fast=opts.fast,
                              n_ticks=n_ticks(duration, config.loop.rate_hz), sink=sink,
                              auto_arm=config.loop.auto_arm, live=opts.live)
-        rep = run_threaded(runner, config, opts.fast, warnings)
+        notify = LoopNotifier(Notifier(unset_environment=True), runner, config.loop.status_interval_s,
+                              lambda: f"profile {profile.name}")
+        notify.start()
+        try:
+            rep = run_threaded(runner, config, opts.fast, warnings,
+                               on_signal=lambda s: notify.notifier.stopping("stopping: safe state"))
+        finally:
+            notify.stop()
     finally:
         stats = safe_close(driver, sink)
     # the run's own speed: from the loop's start until the last tick is in the file
@@ -200,8 +257,9 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
                "faults": {kind: rep.fault_counts.get(kind, 0) for kind in DETECTIONS},
                "events": [{"t_s": t - runner.start_s, "level": lv, "name": n, "message": m}
                           for t, lv, n, m in rep.events if lv >= WARNING or n == "state"][-200:]}
-    if hasattr(driver, "counters"):
-        summary["driver"] = driver.counters()
+    counters = driver.counters()
+    if counters:
+        summary["driver"] = counters
     if stats is not None:
         summary["logger"] = {"ticks_logged": stats.ticks_logged, "ticks_dropped": stats.ticks_dropped,
                              "batches_dropped": stats.batches_dropped, "events_logged": stats.events_logged,
@@ -234,6 +292,8 @@ def run_threaded(runner: LoopRunner, config, fast: bool, warnings: list[str], on
 
     def handle(signum, _frame) -> None:
         stopped_by.append(signal.Signals(signum).name)
+        if runner.stop_reason is None:
+            runner.stop_reason = stopped_by[0]
         stop.set()
         if on_signal is not None:
             on_signal(signum)

@@ -18,6 +18,7 @@ import math
 from collections import deque
 from enum import Enum
 
+from ewbd.errors import ConfigError
 from ewbd.drivers.base import DriverHealth, DriverState, TelemetrySample
 from sim_backend.model import contact_motor_angle_rad, static_force_per_motor_rad
 
@@ -30,7 +31,28 @@ class LoopState(str, Enum):
 
 #: detection names: the summary counts faults by these, the README's table lists them
 DETECTIONS = ("telemetry_stale", "heartbeat_stale", "e2e_errors", "driver_fault", "bus", "limit", "non_finite",
-              "plausibility", "overruns", "log_writer", "backend")
+              "plausibility", "overruns", "log_writer", "backend", "estop")
+
+#: a timeout must span at least this many loop periods (one late frame must not fault)
+MIN_TIMEOUT_PERIODS = 3
+
+
+def check_timeouts_fit_rate(config) -> None:
+    """Refuse a bus configuration whose timeouts cannot hold at its loop rate (``ConfigError``
+    naming the keys and the rate): telemetry and commands are sent once per period, so a
+    timeout shorter than a few periods faults on the first late frame."""
+    rate = config.loop.rate_hz
+    need_s = MIN_TIMEOUT_PERIODS / rate
+    bad = [f"can.{key} {getattr(config.can, key):g} s" for key in ("telemetry_timeout_s", "command_timeout_s")
+           if getattr(config.can, key) < need_s - 1e-12]
+    if bad:
+        raise ConfigError(f"{' and '.join(bad)} shorter than {MIN_TIMEOUT_PERIODS} periods at loop.rate_hz "
+                          f"{rate:g} ({need_s * 1e3:g} ms): raise the timeout(s) or the rate")
+    from firmware_protocol.codec import get_protocol
+    status_s = get_protocol().cycle_time_s("DRV_Status", rate)
+    if status_s and config.can.heartbeat_timeout_s < MIN_TIMEOUT_PERIODS * status_s - 1e-12:
+        raise ConfigError(f"can.heartbeat_timeout_s {config.can.heartbeat_timeout_s:g} s shorter than "
+                          f"{MIN_TIMEOUT_PERIODS} DRV_Status cycles ({MIN_TIMEOUT_PERIODS * status_s * 1e3:g} ms)")
 
 
 class Safety:

@@ -17,6 +17,7 @@ from ewbd.drivers.model import ModelDriver
 from ewbd.engine import n_ticks, simulate
 from ewbd.loop.clock import Deadlines, SimulatedClock
 from ewbd.loop.cycle import ControlCycle
+from ewbd.mcaplog.records import FIELD_INDEX
 from ewbd.loop.runner import LoopRunner, NullSink
 from ewbd.mcaplog.reader import read_log
 from ewbd.metrics import metrics_of_result
@@ -80,12 +81,12 @@ def test_loop_counts_overruns_and_skips_on_injected_clock():
     rep = _runner(config, driver, clock, 50).run()
     assert rep.overruns == 1 and rep.skipped_periods == 3
     assert rep.ticks == 50  # the loop ends at the same tick index: skipped periods are not run
-    assert driver.reads == 50 - 3
+    assert driver.reads == 50 - 3 + 1  # the skipped periods are not read; the exit tick reads once more
     lat = np.asarray(rep.lateness_us)
     assert lat.max() == pytest.approx(300.0, abs=1e-2)
     assert np.count_nonzero(lat > 1e-3) == 1
     # the plant kept moving with the held voltage over the skipped periods
-    assert driver.plant.steps == 49
+    assert driver.plant.steps == 49 + 1  # (+1: the exit tick, one period later)
 
 
 def test_fast_loop_equals_the_engine_sample_by_sample():
@@ -110,9 +111,13 @@ def test_fast_loop_equals_the_engine_sample_by_sample():
                         auto_arm=True, with_plant=True, stop=threading.Event())
     runner.run()
     rows = np.array(sink.rows, dtype=float)
-    assert rows.shape[0] == len(ref.t_s)
-    np.testing.assert_array_equal(rows[:, 6], ref.force_n)
-    np.testing.assert_array_equal(rows[:, 9], ref.voltage_cmd_v)
+    # every tick, then the safe-state command the run ended with
+    assert rows.shape[0] == len(ref.t_s) + 1
+    f = FIELD_INDEX
+    np.testing.assert_array_equal(rows[:-1, f["force_n"]], ref.force_n)
+    np.testing.assert_array_equal(rows[:-1, f["voltage_cmd_v"]], ref.voltage_cmd_v)
+    assert rows[-1, f["voltage_cmd_v"]] == 0.0 and rows[-1, f["output_enabled"]] == 0.0
+    assert (rows[:-1, f["output_enabled"]] == 1.0).all() and (rows[:-1, f["loop_state"]] == 1).all()
 
 
 # ---------------------------------------------------------------- the command line
@@ -150,7 +155,9 @@ def test_mcap_round_trip_every_topic_and_field(fast_full_step):
     assert not log.truncated
     for topic, fields in TOPIC_FIELDS.items():
         assert sorted(log[topic].fields) == sorted(fields), topic
-        assert len(log[topic]) == 2101
+        assert len(log[topic]) == 2101 + 1  # every tick, then the safe-state command the run ended with
+    ctl = log["/ewb/control"]
+    assert ctl["voltage_cmd_v"][-1] == 0.0 and not ctl["output_enabled"][-1] and ctl["output_enabled"][:-1].all()
     # one log_time per tick across topics; telemetry's publish_time is the sample's own time
     lt = log["/ewb/telemetry"].log_time
     for topic in TOPIC_FIELDS:
@@ -189,7 +196,7 @@ def test_foxglove_reader_opens_a_daemon_log(fast_full_step):
     summary = json.loads(out.stdout)
     assert summary["ok"], summary["errors"]
     for topic, fields in TOPIC_FIELDS.items():
-        assert summary["topics"][topic]["count"] == 2101
+        assert summary["topics"][topic]["count"] == 2101 + 1
         assert sorted(summary["topics"][topic]["fields"]) == sorted(fields)
     assert summary["topics"]["/ewb/events"]["schema"] == "foxglove.Log"
 

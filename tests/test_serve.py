@@ -50,9 +50,9 @@ def _start(tmp_path, extra_cfg="", backend="sim", watchdog_usec=1_000_000, env_e
     listener = NotifyListener(tmp_path / "notify.sock")
     listener.start()
     env = dict(os.environ, NOTIFY_SOCKET=str(tmp_path / "notify.sock"), WATCHDOG_USEC=str(watchdog_usec),
-               EWBD_TEST_HOOKS="1", EWBD_OPENED_FILE=str(tmp_path / "opened"), PYTHONPATH=str(ROOT))
+               EWBD_OPENED_FILE=str(tmp_path / "opened"), PYTHONPATH=str(ROOT))
     env.update(env_extra or {})
-    code = "import tests.slow_backend, sys; from ewbd.cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import tests.slow_backend, tests.stall_hook, sys; from ewbd.cli import main; sys.exit(main(sys.argv[1:]))"
     proc = subprocess.Popen([sys.executable, "-c", code, "serve", "--config", str(cfg)], env=env, cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sock = str(tmp_path / "ctl.sock")
@@ -74,6 +74,16 @@ def _stop(proc, listener):
 
 def call(sock, **req):
     return request(sock, req)
+
+
+def arm(sock, within_s=10.0):
+    """Arm, retrying while the loop is not on time yet (loop.arm_after_ticks); the last reply."""
+    deadline = time.monotonic() + within_s
+    while True:
+        rep = call(sock, cmd="arm")
+        if rep["ok"] or "not on time" not in rep["error"] or time.monotonic() > deadline:
+            return rep
+        time.sleep(0.05)
 
 
 def test_ready_only_after_the_driver_is_up_then_watchdog_and_stopping(tmp_path):
@@ -112,8 +122,9 @@ def test_every_command_and_bad_requests_change_nothing(tmp_path):
     try:
         st = call(sock, cmd="status")
         assert st["ok"] and st["state"] == "disarmed"   # serve never arms by itself
+        rep = arm(sock)
+        assert rep["ok"], rep
         assert call(sock, cmd="setpoint", value=1500.0)["ok"]
-        assert call(sock, cmd="arm")["ok"]
         deadline = time.monotonic() + 10
         while abs(call(sock, cmd="status")["force_n"] - 1500.0) > 0.02 * 1500.0 and time.monotonic() < deadline:
             time.sleep(0.1)

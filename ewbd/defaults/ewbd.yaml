@@ -50,6 +50,7 @@ controller:
 loop:
   rate_hz: 1000.0
   auto_arm: true                 # `ewbd run` arms once the driver is healthy (`ewbd serve` never does)
+  arm_after_ticks: 100           # arm only after this many consecutive on-time ticks (0: at once)
   status_interval_s: 0.25
   realtime:                      # applied to the loop thread only; each failure is reported, never ignored
     sched_fifo_priority: null    # e.g. 80 (needs CAP_SYS_NICE)
@@ -112,3 +113,31 @@ design:                          # the sizing step of reference section 4
   sizing_gear_ratio: 1.0         # N_a = 1 as published: torque at the screw
   travel_m: 0.001                # G_w: gap plus clamping travel, normal to the disc
   apply_time_s: 0.2              # tau
+
+tuning:                          # `ewbd tune` and `ewbd robustness` (README: Controller tuning)
+  mu: [0.35, 0.40, 0.45]         # friction values of a tuning; several: robust (worst case over the set)
+  geometries: null               # null: plant.geometry; e.g. [optimized, normal] for both
+  robustness_mu: [0.30, 0.35, 0.40, 0.45]   # `ewbd robustness` without --mu
+  objective: itae                # itae | iae | settling (the worst case over the set is minimized)
+  structure: 2dof                # pid: kp ki kd tf | 2dof: also setpoint_weight, derivative on measurement, clamping
+  step_force_n: 10217.0          # the full-demand step the targets apply to
+  hold_s: 2.0                    # simulated after the step (as `ewbd run`'s default step:10217)
+  max_overshoot_pct: 5.0
+  max_rise_time_s: 0.2           # 10-90 %
+  max_settling_time_s: 0.8       # 2 % band; null: not a constraint
+  max_steady_state_error_pct: 0.2  # |sse| (mean over the last 10 % of the hold) in % of the step
+  max_voltage_v: 12.0            # |command| for the full step; limiting is allowed (its time is reported)
+  max_time_at_limit_s: null      # null: any time at the limit is allowed
+  min_gain_margin_db: 6.0        # on the sampled loop (ZOH plant x discrete controller)
+  min_phase_margin_deg: 45.0
+  bounds:                        # search ranges [min, max]; kp ki kd tf on a log scale
+    kp: [1.0e-5, 3.0e-3]
+    ki: [1.0e-5, 2.0e-2]
+    kd: [1.0e-7, 3.0e-4]
+    tf: [1.0e-3, 0.2]
+    setpoint_weight: [0.0, 1.5]
+  generations: 40                # differential evolution: generations ...
+  population: 40                 # ... and candidates per generation
+  local_evaluations: 150         # Nelder-Mead refinement of the best (0: none)
+  seed: 1
+  workers: null                  # processes; null: one per CPU

@@ -91,6 +91,21 @@ class MotorDriver(ABC):
         """Health on the loop clock; backends with a bus override this."""
         return DriverHealth(self.sample_age_s(now_s), 0.0, 0, "ok")
 
+    def estop(self) -> bool:
+        """Emergency stop: the output off now and until enabled again. A backend with an
+        E-stop frame sends it (returns True when sent); the default only disables."""
+        self.command_voltage(0.0)
+        self.disable()
+        return True
+
+    def reset_faults(self) -> bool:
+        """Clear the driver's own latched faults (a backend with a fault-reset frame sends it)."""
+        return True
+
+    def counters(self) -> dict:
+        """Backend counters for the run's summary (frames, errors...); none by default."""
+        return {}
+
     def alive_counters(self) -> tuple[int, int]:
         """E2E alive counters of the newest telemetry frame and of the command sent last; -1 without a bus."""
         return -1, -1

@@ -38,6 +38,12 @@ class ControlCycle:
     def write(self, voltage_v: float) -> None:
         self.driver.command_voltage(voltage_v)
 
+    def hold(self, run_time_s: float) -> None:
+        """Disarmed: the setpoint tracked, the controller held at rest, 0 V out."""
+        self.setpoint_n = self.setpoint_at(run_time_s)
+        self.controller.reset()
+        self.driver.command_voltage(0.0)
+
     def tick(self, now_s: float, run_time_s: float) -> TelemetrySample | None:
         """One whole period: newest telemetry as of ``now_s``, the setpoint at ``run_time_s``, command out."""
         s = self.read(now_s)

@@ -16,33 +16,48 @@ from dataclasses import dataclass, field
 
 from ewbd.loop.clock import Deadlines
 from ewbd.loop.cycle import ControlCycle
+from ewbd.loop.setpoint import Programme, SetpointSource
+from ewbd.mcaplog.records import LOOP_STATE_CODES
+from ewbd.profiles import Profile
 from ewbd.safety import LoopState, Safety
 
 NAN = float("nan")
 EVENTS_KEPT = 1000
 _NO_PLANT = (NAN, NAN, NAN, NAN, NAN, NAN)
+_STATE_CODE = {st: LOOP_STATE_CODES[st.value] for st in LoopState}
 _STATS_CAPACITY = 1 << 20  # per-tick timing kept for percentiles (about 17 min at 1 kHz)
 
 # /ewb/events levels (foxglove.Log)
 DEBUG, INFO, WARNING, ERROR, FATAL = 1, 2, 3, 4, 5
 
 
-class NullSink:
-    """A logger that logs nothing (no --log)."""
+class LogSink:
+    """Where the loop hands its ticks and events: the declared interface of every log sink
+    (``McapLogger``, the service's rotating sink). This base logs nothing (no --log)."""
 
     def log_tick(self, values: tuple) -> None:
-        pass
+        """One tick, order = ``TICK_FIELDS``. Loop thread only; must never wait (except in --fast)."""
 
     def log_event(self, log_time_ns: int, level: int, name: str, message: str) -> None:
-        pass
+        """One /ewb/events entry. Any thread."""
+
+    def flush_pending(self) -> None:
+        """Hand the loop-side batch over now (loop thread; before the sink is swapped out)."""
+
+    def close(self):
+        """Finish the log; returns its statistics (None without one)."""
+        return None
 
     @property
-    def writer_error(self):
+    def writer_error(self) -> str | None:
         return None
 
     @property
     def dropped_ticks(self) -> int:
         return 0
+
+
+NullSink = LogSink
 
 
 @dataclass
@@ -85,10 +100,19 @@ class _Ring:
 
 
 class LoopRunner:
+    """The fixed-rate loop. Each tick: read -> supervise -> update -> write -> record.
+
+    State changes (arm, disarm, fault, E-stop) happen only in the loop thread: requests
+    from other threads go through ``requests`` (bounded, applied between ticks), except
+    E-stop and disarm, which are flags checked at the start of every tick so that they
+    are never refused or queued behind anything (``request_estop``, ``request_disarm``).
+    """
+
     def __init__(self, *, cycle: ControlCycle, safety: Safety, clock, rate_hz: float, n_ticks: int | None,
                  sink, epoch_offset_ns: int, auto_arm: bool, with_plant: bool, stop: threading.Event,
                  status: "queue.Queue | None" = None, status_interval_s: float = 0.25,
-                 requests: "queue.Queue | None" = None, stats_capacity: int = _STATS_CAPACITY):
+                 requests: "queue.Queue | None" = None, stats_capacity: int = _STATS_CAPACITY,
+                 programme: "Profile | Programme | None" = None, arm_after_ticks: int = 0):
         self.cycle = cycle
         self.driver = cycle.driver
         self.pid = cycle.controller
@@ -96,16 +120,28 @@ class LoopRunner:
         self.clock = clock
         self.period_s = 1.0 / rate_hz
         self.rate_hz = rate_hz
-        self.n_ticks = n_ticks
+        self.n_ticks = n_ticks  # with auto_arm: counted from the tick that armed
         self.sink = sink
         self.epoch_offset_ns = epoch_offset_ns
         self.auto_arm = auto_arm
         self.with_plant = with_plant
         self.stop = stop
+        self.stop_reason: str | None = None  # set by whoever sets ``stop`` (e.g. "SIGTERM")
         self.status = status
         self.requests = requests  # (fn(runner, now_s) -> dict, reply(dict)) pairs, bounded, from other threads
         self.event_lines: queue.Queue = queue.Queue(maxsize=256)  # read by a printer thread
         self.status_every = max(1, int(round(status_interval_s * rate_hz)))
+        # `ewbd run`'s programme, started when it arms (by default the cycle's own setpoint function)
+        if programme is None:
+            programme = Programme("programme", cycle.setpoint_at)
+        self.programme = programme
+        self.source = SetpointSource()
+        cycle.setpoint_at = self.source.value
+        # a simulated clock is on time by construction
+        self.arm_after_ticks = 0 if getattr(clock, "simulated", False) else arm_after_ticks
+        self.on_time_ticks = 0  # consecutive ticks without an overrun
+        self._estop_req, self._estop_ack = threading.Event(), threading.Event()
+        self._disarm_req, self._disarm_ack = threading.Event(), threading.Event()
         self._lat = _Ring(stats_capacity)
         self._comp = _Ring(stats_capacity)
         self._read = _Ring(stats_capacity)   # per phase: read (driver), update (safety + PID), write
@@ -115,7 +151,7 @@ class LoopRunner:
         self.tick_count = 0  # read by watchdog monitors: progress of the loop
         self.overruns = 0    # read by status reporters
         self.start_s = 0.0
-        self.test_stall_s = 0.0  # test hook: a tick that stalls this long once
+        self.wall0_s = time.perf_counter()
 
     # --- events (cheap: the sink queues them to the writer process) ---
     def event(self, t_s: float, level: int, name: str, message: str) -> None:
@@ -136,11 +172,19 @@ class LoopRunner:
         except Exception as exc:  # noqa: BLE001
             self.report.events.append((self.clock.now(), ERROR, "safe-state", f"could not command it: {exc}"))
 
+    # --- state changes (loop thread only) ---
     def arm(self, t_s: float) -> str | None:
-        """Arm if the driver is healthy; returns why not otherwise."""
+        """Arm from rest (setpoint 0 N, controller reset) if the driver is healthy and the loop
+        on time; returns why not otherwise. Arming an armed loop changes nothing."""
+        if self.safety.state is LoopState.ARMED:
+            return None
         why = self.safety.healthy_for_arming(self.cycle.sample, self.driver.health(t_s))
         if why is not None:
             return why
+        if self.on_time_ticks < self.arm_after_ticks:
+            return (f"the loop is not on time yet: {self.on_time_ticks} of {self.arm_after_ticks} consecutive "
+                    "ticks without an overrun (loop.arm_after_ticks)")
+        self.source.cancel()
         self.pid.reset()  # from rest: the previous error is zero
         self.driver.enable()
         self.safety.arm()
@@ -148,6 +192,8 @@ class LoopRunner:
         return None
 
     def disarm(self, t_s: float, why: str) -> None:
+        """Safe state, the profile cancelled, setpoint 0 N."""
+        self.source.cancel()
         if self.safety.state is LoopState.ARMED:
             self._safe_state()
             self.safety.disarm()
@@ -161,34 +207,128 @@ class LoopRunner:
 
     def _fault(self, t_s: float, kind: str, cause: str) -> None:
         self._safe_state()
+        self.source.cancel()
         self.safety.latch(kind, cause)
         self.event(t_s, ERROR, "fault", f"{kind}: {cause}")
 
+    def estop(self, t_s: float, why: str = "requested by an operator") -> None:
+        """PC_EStop on the bus, the safe state, latched until a reset."""
+        try:
+            sent = self.driver.estop()
+        except Exception as exc:  # noqa: BLE001  the safe state follows anyway
+            sent, why = False, f"{why}; PC_EStop not sent: {exc}"
+        self._fault(t_s, "estop", why if sent or "not sent" in why else f"{why} (backend has no E-stop frame)")
+
+    # --- urgent requests from other threads: never queued, applied at the next tick ---
+    def request_estop(self, timeout_s: float) -> bool:
+        """Flag an E-stop; True once the loop has applied it (within ``timeout_s``)."""
+        self._estop_ack.clear()
+        self._estop_req.set()
+        return self._estop_ack.wait(timeout_s)
+
+    def request_disarm(self, timeout_s: float) -> bool:
+        self._disarm_ack.clear()
+        self._disarm_req.set()
+        return self._disarm_ack.wait(timeout_s)
+
+    def _urgent(self, now_s: float) -> None:
+        if self._estop_req.is_set():
+            self._estop_req.clear()
+            self.estop(now_s)
+            self._estop_ack.set()
+        if self._disarm_req.is_set():
+            self._disarm_req.clear()
+            self.disarm(now_s, "requested")
+            self._disarm_ack.set()
+
+    # --- the tick's phases ---
+    def _supervise(self, s, health, now_s: float, k: int) -> bool:
+        """Safety between read and update; auto-arm (`ewbd run`). True if this tick drives the motor."""
+        safety = self.safety
+        if safety.state is LoopState.ARMED:
+            fault = safety.check(s, health, now_s)
+            if fault is not None:
+                self._fault(now_s, *fault)
+        elif self._auto_arm_pending and safety.state is LoopState.DISARMED:
+            if self.arm(now_s) is None:
+                self._auto_arm_pending = False
+                self.source.start(self.programme, now_s - self.start_s)
+                if self.n_ticks is not None:
+                    self._end_tick = k + self.n_ticks
+        return safety.state is LoopState.ARMED
+
+    def _update_and_write(self, armed: bool, run_time_s: float, now_s: float, perf) -> tuple[float, float, bool]:
+        """The controller's command (armed) or the disarmed hold (0 V); returns (u, t_write, armed)."""
+        cycle = self.cycle
+        if armed:
+            u = cycle.update(run_time_s)
+            fault = self.safety.check_command(u)
+            if fault is not None:
+                self._fault(now_s, *fault)  # the safe state is the write
+                return 0.0, perf(), False
+            tw = perf()
+            cycle.write(u)
+            return u, tw, True
+        tw = perf()
+        cycle.hold(run_time_s)
+        return 0.0, tw, False
+
+    def _record(self, k: int, t_ns: int, s, u: float, armed: bool, late_us: float, compute_us: float,
+                overruns: int) -> None:
+        """One tick into the log; order = ``TICK_FIELDS`` (ewbd/mcaplog/records.py)."""
+        pid, r = self.pid, self.cycle.setpoint_n
+        x = self.driver.plant_state() if self.with_plant else None
+        self.sink.log_tick((k, t_ns, self.epoch_offset_ns + round(s.time_s * 1e9), s.current_a,
+                            s.encoder_counts, s.encoder_angle_rad, s.force_n, r, r - s.force_n, u,
+                            pid.p_term_v if armed else 0.0, pid.i_term_v if armed else 0.0,
+                            pid.d_term_v if armed else 0.0, pid.saturated and armed, late_us, compute_us,
+                            overruns) + self.driver.alive_counters()
+                           + (_STATE_CODE[self.safety.state], armed)
+                           + (tuple(x) if x is not None else _NO_PLANT))
+
+    def _record_final(self, k: int) -> None:
+        """The safe-state command as the log's last /ewb/control message: the log shows how it ended."""
+        # at the deadline of the tick that would have followed (or now, if that is later)
+        now = max(self.clock.now(), self.start_s + k * self.period_s)
+        try:
+            s = self.cycle.read(now)  # an exit tick: read, the safe state (already commanded), record
+        except Exception:  # noqa: BLE001  the backend is gone: its last sample
+            s = self.cycle.sample
+        if s is None:
+            return
+        self.cycle.setpoint_n = 0.0
+        self._record(k, self.epoch_offset_ns + round(now * 1e9), s, 0.0, False, NAN, NAN, self.report.overruns)
+
     def run(self) -> LoopReport:
-        clock, cycle, driver, pid, safety, sink = self.clock, self.cycle, self.driver, self.pid, self.safety, self.sink
-        period, offset, with_plant = self.period_s, self.epoch_offset_ns, self.with_plant
+        clock, cycle, driver, safety, sink = self.clock, self.cycle, self.driver, self.safety, self.sink
+        period, offset = self.period_s, self.epoch_offset_ns
         perf = time.perf_counter
         lat_add, comp_add, read_add = self._lat.add, self._comp.add, self._read.add
         upd_add, wr_add = self._upd.add, self._wr.add
-        ARMED = LoopState.ARMED
+        supervise, update_and_write, record, urgent = self._supervise, self._update_and_write, self._record, self._urgent
+        estop_req, disarm_req = self._estop_req, self._disarm_req
         start = clock.now()
         self.start_s = start
         wall0 = self.wall0_s = time.perf_counter()
         dl = Deadlines(start, period)
         rep = self.report
-        n_ticks = self.n_ticks
+        self._auto_arm_pending = self.auto_arm
+        self._end_tick = self.n_ticks
+        self.on_time_ticks = 0
         requests = self.requests
         max_late = 0.0
         executed = 0
-        self.event(start, INFO, "state", "disarmed: loop started")
+        self.event(start, INFO, "state", f"{safety.state.value}: loop started")
         while not self.stop.is_set():
             k = dl.k
-            if n_ticks is not None and k >= n_ticks:
+            if self._end_tick is not None and k >= self._end_tick:
                 break
             deadline = dl.deadline_s
             clock.sleep_until(deadline)
             wake = clock.now()
             late_us = (wake - deadline) * 1e6
+            if estop_req.is_set() or disarm_req.is_set():
+                urgent(wake)
             if requests is not None and not requests.empty():
                 self._serve_requests(wake)
             t0 = perf()
@@ -199,46 +339,16 @@ class LoopRunner:
                 self._fault(wake, "backend", f"driver read failed: {exc}")
                 break
             t1 = perf()
-            if safety.state is ARMED:
-                fault = safety.check(s, health, wake)
-                if fault is not None:
-                    self._fault(wake, *fault)
-            elif self.auto_arm and safety.state is LoopState.DISARMED:
-                self.arm(wake)
-            armed = safety.state is ARMED
+            armed = supervise(s, health, wake, k)
             try:
-                if armed:
-                    u = cycle.update(deadline - start)
-                    fault = safety.check_command(u)
-                    if fault is not None:
-                        self._fault(wake, *fault)
-                        armed, u = False, 0.0
-                        tw = perf()
-                    else:
-                        tw = perf()
-                        cycle.write(u)
-                else:
-                    cycle.setpoint_n = cycle.setpoint_at(deadline - start)
-                    pid.reset()
-                    u = 0.0
-                    tw = perf()
-                    driver.command_voltage(0.0)
+                u, tw, armed = update_and_write(armed, deadline - start, wake, perf)
             except Exception as exc:  # noqa: BLE001
                 self._fault(wake, "backend", f"driver write failed: {exc}")
                 break
             t2 = perf()
-            if self.test_stall_s:
-                time.sleep(self.test_stall_s)
-                self.test_stall_s = 0.0
             compute_us = (t2 - t0) * 1e6
-            x = driver.plant_state() if with_plant else None
             if s is not None:
-                r = cycle.setpoint_n
-                sink.log_tick((k, offset + round(deadline * 1e9), offset + round(s.time_s * 1e9), s.current_a,
-                               s.encoder_counts, s.encoder_angle_rad, s.force_n, r, r - s.force_n, u,
-                               pid.p_term_v if armed else 0.0, pid.i_term_v if armed else 0.0,
-                               pid.d_term_v if armed else 0.0, pid.saturated and armed, late_us, compute_us,
-                               dl.overruns) + driver.alive_counters() + (tuple(x) if x is not None else _NO_PLANT))
+                record(k, offset + round(deadline * 1e9), s, u, armed, late_us, compute_us, dl.overruns)
             lat_add(late_us)
             comp_add(compute_us)
             read_add((t1 - t0) * 1e6)
@@ -251,8 +361,11 @@ class LoopRunner:
                 self._post_status(k, late_us, dl.overruns, cycle.setpoint_n, s)
             missed = dl.advance(clock.now())
             if missed:
+                self.on_time_ticks = 0
                 self.overruns = dl.overruns
                 self.event(clock.now(), WARNING, "overrun", f"tick {k} overran: skipped {missed} period(s)")
+            else:
+                self.on_time_ticks += 1
             if armed:
                 fault = safety.overrun(missed)
                 if fault is not None:
@@ -265,6 +378,15 @@ class LoopRunner:
         self._safe_state()
         if sink.writer_error is not None and safety.state is not LoopState.FAULT:
             self._fault(clock.now(), "log_writer", f"log writer failed: {sink.writer_error}")
+        rep.final_state = safety.state.value  # the state the run ended in (before the exit's disarm)
+        if safety.state is LoopState.ARMED:
+            safety.disarm()
+            self.source.cancel()
+            why = (f"stopped by {self.stop_reason}" if self.stop_reason
+                   else "stopped" if self.stop.is_set() else "end of the run")
+            self.event(clock.now(), INFO, "state", f"disarmed: {why}; safe state commanded")
+        if sink.writer_error is None:
+            self._record_final(self.tick_count)
         rep.wall_s = time.perf_counter() - wall0
         rep.ticks = self.tick_count
         rep.ticks_executed = executed
@@ -276,7 +398,6 @@ class LoopRunner:
         rep.update_us = self._upd.values()
         rep.write_us = self._wr.values()
         rep.max_lateness_us = max_late
-        rep.final_state = safety.state.value
         rep.fault_cause = safety.fault_cause
         rep.fault_counts = dict(safety.counts)
         return rep

@@ -31,6 +31,8 @@ TICK_FIELDS: tuple[str, ...] = (
     "overruns",
     "telemetry_alive_counter",
     "command_alive_counter",
+    "loop_state",
+    "output_enabled",
     "x_w_m",
     "v_w_mps",
     "theta_m_rad",
@@ -40,8 +42,8 @@ TICK_FIELDS: tuple[str, ...] = (
 )
 
 INT_FIELDS = frozenset({"tick", "log_time_ns", "sample_time_ns", "encoder_counts", "overruns",
-                        "telemetry_alive_counter", "command_alive_counter"})
-BOOL_FIELDS = frozenset({"saturated"})
+                        "telemetry_alive_counter", "command_alive_counter", "loop_state"})
+BOOL_FIELDS = frozenset({"saturated", "output_enabled"})
 FLOAT_FIELDS = tuple(f for f in TICK_FIELDS if f not in INT_FIELDS and f not in BOOL_FIELDS)
 
 
@@ -56,7 +58,7 @@ def _code(name: str) -> str:
 #: struct format: little endian, no padding.
 TICK_FORMAT = "<" + "".join(_code(f) for f in TICK_FIELDS)
 TICK_STRUCT = struct.Struct(TICK_FORMAT)
-TICK_SIZE = TICK_STRUCT.size  # 193 bytes
+TICK_SIZE = TICK_STRUCT.size  # 202 bytes
 
 _NP_CODE = {"q": "<i8", "?": "?", "d": "<f8"}
 #: numpy dtype with the same packed layout as TICK_STRUCT.
@@ -64,6 +66,9 @@ TICK_DTYPE = np.dtype([(f, _NP_CODE[_code(f)]) for f in TICK_FIELDS])
 assert TICK_DTYPE.itemsize == TICK_SIZE
 
 FIELD_INDEX = {f: i for i, f in enumerate(TICK_FIELDS)}
+
+#: ``loop_state`` codes (an integer, so that Foxglove can plot it); the names are ``LoopState``'s values
+LOOP_STATE_CODES = {"disarmed": 0, "armed": 1, "fault": 2}
 
 pack_tick = TICK_STRUCT.pack
 pack_tick_into = TICK_STRUCT.pack_into

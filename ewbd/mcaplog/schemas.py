@@ -27,6 +27,8 @@ _UNITS = {
     "overruns": "cumulative overrun count",
     "telemetry_alive_counter": "E2E alive counter of the telemetry frame (-1: no bus)",
     "command_alive_counter": "E2E alive counter of the command frame sent (-1: no bus)",
+    "loop_state": "loop state: 0 disarmed, 1 armed, 2 fault",
+    "output_enabled": "driver output enabled by this command (false: the safe state)",
     "x_w_m": "true wedge position [m] (model backend)",
     "v_w_mps": "true wedge velocity [m/s] (model backend)",
     "theta_m_rad": "true motor angle [rad] (model backend)",
@@ -56,7 +58,7 @@ CONTROL = TopicSpec(
     "/ewb/control",
     "ewb.Control",
     ("setpoint_n", "error_n", "voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated",
-     "command_alive_counter"),
+     "command_alive_counter", "loop_state", "output_enabled"),
 )
 LOOP = TopicSpec("/ewb/loop", "ewb.Loop", ("tick", "lateness_us", "compute_us", "overruns"))
 PLANT = TopicSpec(

@@ -18,7 +18,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 
-__all__ = ["Notifier", "WatchdogMonitor"]
+__all__ = ["LoopNotifier", "Notifier", "WatchdogMonitor"]
 
 
 def _address(raw: str) -> str | bytes | None:
@@ -158,3 +158,47 @@ class WatchdogMonitor(threading.Thread):
         self._stop_evt.set()
         if self.is_alive() and threading.current_thread() is not self:
             self.join(timeout)
+
+
+class LoopNotifier(threading.Thread):
+    """What every mode tells systemd about a loop (``ewbd run`` and ``ewbd serve`` alike):
+    READY=1 once the backend is up and the loop ticks, STATUS= every ``interval_s``, WATCHDOG=1
+    while ticks advance (``WatchdogMonitor``), STOPPING=1 on ``stop()``. Without NOTIFY_SOCKET
+    it does nothing (the thread is not even started)."""
+
+    def __init__(self, notifier: Notifier, runner, interval_s: float, describe: Callable[[], str]):
+        super().__init__(name="ewbd-notify", daemon=True)
+        self.notifier, self.runner, self.interval_s, self.describe = notifier, runner, interval_s, describe
+        self.ready_sent = False
+        self._stop_evt = threading.Event()
+        self.watchdog = WatchdogMonitor(notifier, lambda: runner.tick_count) \
+            if notifier.enabled and notifier.watchdog_interval_s else None
+
+    def status_text(self) -> str:
+        r = self.runner
+        return (f"{r.safety.state.value}; {r.rate_hz:g} Hz; tick {r.tick_count}; overruns {r.overruns}; "
+                f"{self.describe()}")
+
+    def start(self) -> None:
+        if not self.notifier.enabled:
+            return
+        super().start()
+        if self.watchdog is not None:
+            self.watchdog.start()
+
+    def run(self) -> None:
+        n, r = self.notifier, self.runner
+        while not self._stop_evt.wait(self.interval_s):
+            if not self.ready_sent and r.tick_count > 0:
+                n.ready(f"{r.safety.state.value}, {r.rate_hz:g} Hz")
+                self.ready_sent = True
+            if self.ready_sent:
+                n.status(self.status_text())
+
+    def stop(self) -> None:
+        self.notifier.stopping("stopping")
+        self._stop_evt.set()
+        if self.watchdog is not None:
+            self.watchdog.stop()
+        if self.is_alive():
+            self.join(1.0)

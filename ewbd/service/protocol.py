@@ -4,6 +4,7 @@ Requests (``id`` is optional on every request and echoed in the reply)::
 
     {"cmd": "status"}
     {"cmd": "arm"} / {"cmd": "disarm"} / {"cmd": "reset"} / {"cmd": "stop"} / {"cmd": "log_rotate"}
+    {"cmd": "estop"}                                           # never queued, never refused: latched until reset
     {"cmd": "setpoint", "value": 5000.0}                      # N, finite, within the limits
     {"cmd": "run", "profile": "step:5000@0.2"}                 # or "programme"
     {"cmd": "run", "profile": {"points": [[0, 0], [0.1, 5000]], "name": "ramp.yaml"}}
@@ -23,7 +24,8 @@ from dataclasses import dataclass, field
 from ewbd.errors import ProfileError
 from ewbd.profiles import REFERENCE_FULL_FORCE_N, Profile, parse_profile, table_from_data
 
-__all__ = ["COMMANDS", "Command", "Limits", "RequestError", "error_reply", "validate_request"]
+__all__ = ["COMMANDS", "Command", "Limits", "RequestError", "check_profile_forces", "error_reply",
+           "validate_request"]
 
 PROTOCOL_VERSION = 1
 MAX_SPEC_CHARS = 64
@@ -58,7 +60,7 @@ class Command:
 # command -> allowed keys besides "cmd" and "id"
 COMMANDS: dict[str, frozenset[str]] = {
     "status": frozenset(), "arm": frozenset(), "disarm": frozenset(), "reset": frozenset(),
-    "stop": frozenset(), "log_rotate": frozenset(),
+    "stop": frozenset(), "log_rotate": frozenset(), "estop": frozenset(),
     "setpoint": frozenset({"value"}), "run": frozenset({"profile"}), "set": frozenset({"key", "value"}),
 }
 _REQUIRED = {"setpoint": ("value",), "run": ("profile",), "set": ("key", "value")}
@@ -118,10 +120,14 @@ def _profile(p: object, limits) -> Profile:
         raise RequestError(f"profile: expected a spec string or {{\"points\": ...}}, got {type(p).__name__}")
     if prof.duration_s > limits.max_profile_duration_s:
         raise RequestError(f"profile {prof.name}: {prof.duration_s:g} s, longer than {limits.max_profile_duration_s:g} s")
-    lo, hi = min(prof.values_n), max(prof.values_n)
-    for x in (lo, hi):
-        _check_force(x, limits, f"profile {prof.name}: force")
+    check_profile_forces(prof, limits)
     return prof
+
+
+def check_profile_forces(prof: Profile, limits) -> None:
+    """Every force of the profile within [min_setpoint_n, max_setpoint_n] (``RequestError`` otherwise)."""
+    for x in (min(prof.values_n), max(prof.values_n)):
+        _check_force(x, limits, f"profile {prof.name}: force")
 
 
 def validate_request(req: dict, limits) -> Command:

@@ -9,6 +9,7 @@ loop's tick count advances).
 """
 from __future__ import annotations
 
+import copy
 import os
 import queue
 import sys
@@ -20,43 +21,21 @@ from pathlib import Path
 from ewbd.controller import PID
 from ewbd.daemon import make_runner, new_logger, open_backend, run_threaded, safe_close
 from ewbd.errors import LogPathError
-from ewbd.loop.runner import INFO, WARNING, NullSink
-from ewbd.profiles import Profile
+from ewbd.loop.runner import INFO, WARNING, LogSink
+from ewbd.loop.setpoint import SetpointSource
+from ewbd.safety import LoopState
 from ewbd.service.control import ControlServer
-from ewbd.service.notify import Notifier, WatchdogMonitor
+from ewbd.service.notify import LoopNotifier, Notifier
 from ewbd.service.protocol import RequestError, error_reply, validate_request
 
-TEST_HOOKS = os.environ.get("EWBD_TEST_HOOKS") == "1"  # enables {"cmd": "test_stall", "seconds": S}
 
 
-class SetpointSource:
-    """The setpoint of the service: a constant, or a profile started at a run time. Changed
-    only by requests the loop applies, so the loop thread is its only user."""
-
-    def __init__(self):
-        self.constant_n = 0.0
-        self.profile: Profile | None = None
-        self.t0 = 0.0
-
-    def value(self, t_s: float) -> float:
-        p = self.profile
-        if p is None:
-            return self.constant_n
-        if t_s - self.t0 > p.duration_s:  # done: hold its last value
-            self.constant_n, self.profile = p.values_n[-1], None
-            return self.constant_n
-        return p.value(t_s - self.t0)
-
-    def describe(self) -> str:
-        return f"profile {self.profile.name}" if self.profile else f"setpoint {self.constant_n:g} N"
-
-
-class RotatingSink:
+class RotatingSink(LogSink):
     """The loop's logger: forwards to the current MCAP logger, which the supervisor swaps
     between ticks (through the request queue) on rotation."""
 
     def __init__(self):
-        self.current = NullSink()
+        self.current: LogSink = LogSink()
         self.path: Path | None = None
 
     def log_tick(self, values: tuple) -> None:
@@ -64,6 +43,9 @@ class RotatingSink:
 
     def log_event(self, log_time_ns: int, level: int, name: str, message: str) -> None:
         self.current.log_event(log_time_ns, level, name, message)
+
+    def flush_pending(self) -> None:
+        self.current.flush_pending()
 
     @property
     def writer_error(self):
@@ -74,7 +56,20 @@ class RotatingSink:
         return self.current.dropped_ticks
 
     def close(self):
-        return self.current.close() if hasattr(self.current, "close") else None
+        return self.current.close()
+
+
+def _check_log_dir(d: Path) -> None:
+    """The log directory exists and is writable, or can be made (without making it yet)."""
+    p = d
+    while not p.exists():
+        if p.parent == p:
+            break
+        p = p.parent
+    if not p.is_dir():
+        raise LogPathError(f"log directory {d}: {p} is not a directory")
+    if not os.access(p, os.W_OK):
+        raise LogPathError(f"log directory {d}: not writable" + (f" (nor can it be made in {p})" if p != d else ""))
 
 
 class Service:
@@ -83,7 +78,6 @@ class Service:
         self.sv = config.service
         self.log_dir = Path(config.logging.directory)
         self.notifier = Notifier(unset_environment=True)  # the writer subprocess must not inherit NOTIFY_SOCKET
-        self.source = SetpointSource()
         self.sink = RotatingSink()
         self.requests: queue.Queue = queue.Queue(maxsize=64)
         self.started_s = time.monotonic()
@@ -92,16 +86,12 @@ class Service:
         self._log_opened_s = 0.0
         self._rotate_now = threading.Event()
         self._done = threading.Event()
-        try:
-            self.log_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise LogPathError(f"log directory {self.log_dir}: cannot create ({exc.strerror or exc})") from None
-        if not os.access(self.log_dir, os.W_OK):
-            raise LogPathError(f"log directory {self.log_dir}: not writable")
+        _check_log_dir(self.log_dir)  # made only once the control socket exists
         self.driver = open_backend(config, backend, channel, fast=False)
         self.pid = PID(config.controller, config.dt_s)
-        self.runner = make_runner(config, self.driver, self.pid, self.source.value, fast=False, n_ticks=None,
+        self.runner = make_runner(config, self.driver, self.pid, None, fast=False, n_ticks=None,
                                   sink=self.sink, auto_arm=False, live=False, requests=self.requests)
+        self.source: SetpointSource = self.runner.source
 
     # ------------------------------------------------------------------ logs
     def _new_log_path(self) -> Path:
@@ -121,16 +111,14 @@ class Service:
         old = self.sink.current
 
         def swap(runner, now_s):
-            if hasattr(old, "flush_pending"):
-                old.flush_pending()  # the old logger's loop-side batch, from the loop thread
+            old.flush_pending()  # the old logger's loop-side batch, from the loop thread
             self.sink.current, self.sink.path = new, path
             return {"ok": True}
         if self.runner.tick_count == 0 or not self._call_loop(swap)["ok"]:
             self.sink.current, self.sink.path = new, path
         self._log_opened_s = time.monotonic()
         self.rotations += 1
-        if hasattr(old, "close"):
-            old.close()
+        old.close()
         self._retention()
         return path
 
@@ -176,13 +164,6 @@ class Service:
                 "faults": dict(r.safety.counts)}
 
     def handle(self, req: dict) -> dict:
-        if TEST_HOOKS and isinstance(req, dict) and req.get("cmd") == "test_stall":
-            secs = float(req.get("seconds", 1.0))
-
-            def stall(runner, now_s):
-                runner.test_stall_s = secs
-                return {"ok": True}
-            return self._call_loop(stall)
         try:
             cmd = validate_request(req, self.sv)
         except RequestError as exc:
@@ -190,6 +171,14 @@ class Service:
         name = cmd.name
         if name == "status":
             return self.status()
+        if name in ("estop", "disarm"):  # never queued, never refused: a flag the loop reads every tick
+            r = self.runner
+            done = (r.request_estop if name == "estop" else r.request_disarm)(self.sv.request_timeout_s)
+            if not done:
+                return {"ok": False, "error": f"{name} flagged, but the control loop did not confirm it within "
+                                              f"{self.sv.request_timeout_s:g} s (the driver's command timeout "
+                                              "turns the output off)"}
+            return {"ok": True, "state": r.safety.state.value}
         if name == "log_rotate":
             self._rotate_now.set()
             return {"ok": True, "message": "rotation requested"}
@@ -199,28 +188,32 @@ class Service:
         """In the loop thread: the state changes a request asks for."""
         t_run = now_s - runner.start_s
         name = cmd.name
+        state = runner.safety.state
         if name == "arm":
+            if state is LoopState.ARMED:
+                return {"ok": True, "state": "armed", "message": "already armed"}
             why = runner.arm(now_s)
-            return {"ok": why is None, **({"error": f"cannot arm: {why}"} if why else {"state": "armed"})}
-        if name == "disarm":
-            runner.disarm(now_s, "requested")
-            return {"ok": True, "state": runner.safety.state.value}
+            return {"ok": why is None, **({"error": f"cannot arm: {why}"} if why else
+                                          {"state": "armed", "setpoint_n": 0.0})}
         if name == "reset":
             if not runner.reset_fault(now_s):
                 return {"ok": False, "error": f"no latched fault (state {runner.safety.state.value})"}
-            if hasattr(runner.driver, "reset_faults"):
-                runner.driver.reset_faults()  # and the driver board's own latch
+            runner.driver.reset_faults()  # and the driver board's own latch
             return {"ok": True, "state": runner.safety.state.value}
+        if name in ("setpoint", "run") and state is not LoopState.ARMED:
+            # arming never moves the brake: a setpoint waits for no one
+            return {"ok": False, "error": f"{name} refused: the loop is {state.value}; arm first "
+                                          "(after arm the setpoint is 0 N until one is sent)"}
         if name == "setpoint":
-            self.source.profile, self.source.constant_n = None, float(cmd.value)
-            runner.event(now_s, INFO, "setpoint", f"setpoint {cmd.value:g} N")
+            self.source.hold(cmd.value)
+            runner.event(now_s, INFO, "setpoint", f"setpoint {cmd.value!r} N")
             return {"ok": True, "setpoint_n": cmd.value}
         if name == "run":
-            self.source.profile, self.source.t0 = cmd.profile, t_run
+            self.source.start(cmd.profile, t_run)
             runner.event(now_s, INFO, "profile", f"profile {cmd.profile.name} started ({cmd.profile.duration_s:g} s)")
             return {"ok": True, "profile": cmd.profile.name, "duration_s": cmd.profile.duration_s}
         if name == "stop":
-            self.source.profile, self.source.constant_n = None, 0.0
+            self.source.cancel()
             runner.event(now_s, INFO, "profile", "stopped: setpoint 0 N")
             return {"ok": True, "setpoint_n": 0.0}
         if name == "set":
@@ -228,23 +221,22 @@ class Service:
             params = runner.pid.params.model_copy(update={key: float(cmd.value)})
             type(params).model_validate(params.model_dump())  # the section's own rules still hold
             runner.pid.retune(params)
-            runner.event(now_s, WARNING, "set", f"{cmd.key} = {cmd.value:g}")
+            # the next log file's config metadata shows the effective value, exactly
+            self.raw = copy.deepcopy(self.raw)
+            self.raw.setdefault(section, {})[key] = float(cmd.value)
+            runner.event(now_s, WARNING, "set", f"{cmd.key} = {float(cmd.value)!r}")
             return {"ok": True, cmd.key: cmd.value}
         return {"ok": False, "error": f"unknown command {name}"}
 
     # ------------------------------------------------------------------ supervisor
+    def _describe(self) -> str:
+        return f"{self.source.describe()}; log {self.sink.path.name if self.sink.path else '-'}"
+
     def _supervise(self) -> None:
-        n, r = self.notifier, self.runner
-        ready = False
+        """Log rotation and retention (READY/STATUS/WATCHDOG: the LoopNotifier)."""
+        r = self.runner
         period = self.config.loop.status_interval_s
         while not self._done.wait(period):
-            if not ready and r.tick_count > 0:
-                n.ready(f"{r.safety.state.value}, {self.config.loop.rate_hz:g} Hz")
-                ready = True
-            if ready:
-                n.status(f"{r.safety.state.value}; {self.config.loop.rate_hz:g} Hz; tick {r.tick_count}; "
-                         f"overruns {r.overruns}; {self.source.describe()}; "
-                         f"log {self.sink.path.name if self.sink.path else '-'}")
             too_old = time.monotonic() - self._log_opened_s > self.sv.log_rotate_minutes * 60
             try:
                 too_big = self.sink.path is not None and self.sink.path.stat().st_size > self.sv.log_rotate_mb * 1e6
@@ -260,30 +252,31 @@ class Service:
 
     def serve(self) -> dict:
         server = None
-        watchdog = None
+        notify = LoopNotifier(self.notifier, self.runner, self.config.loop.status_interval_s, self._describe)
         supervisor = threading.Thread(target=self._supervise, name="ewbd-supervisor", daemon=True)
         try:
-            lg, path = self._open_logger()
-            self.sink.current, self.sink.path = lg, path
-            self._log_opened_s = time.monotonic()
             sv = self.sv
+            # the socket first: a second instance or a bad socket path leaves no log file behind
             server = ControlServer(sv.socket, self.handle, mode=sv.socket_mode_bits, group=sv.socket_group,
                                    max_clients=sv.max_clients, client_timeout_s=sv.client_timeout_s,
                                    max_requests_per_s=sv.max_requests_per_s)
             server.start()
+            try:
+                self.log_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise LogPathError(f"log directory {self.log_dir}: cannot create ({exc.strerror or exc})") from None
+            lg, path = self._open_logger()
+            self.sink.current, self.sink.path = lg, path
+            self._log_opened_s = time.monotonic()
             supervisor.start()
-            if self.notifier.watchdog_interval_s:
-                watchdog = WatchdogMonitor(self.notifier, lambda: self.runner.tick_count)
-                watchdog.start()
+            notify.start()
             # a busy server thread must not keep the loop off the GIL for the default 5 ms
             sys.setswitchinterval(2e-4)
             rep = run_threaded(self.runner, self.config, False, [],
                                on_signal=lambda s: self.notifier.stopping("stopping: safe state"))
         finally:
-            self.notifier.stopping("stopping")
+            notify.stop()
             self._done.set()
-            if watchdog is not None:
-                watchdog.stop()
             if server is not None:
                 server.stop()
             stats = safe_close(self.driver, self.sink)
