@@ -121,8 +121,10 @@ class ReportStep:
     @property
     def note(self) -> str:
         notes = []
-        if self.loop_state != "armed":
-            notes.append(f"taken while {self.loop_state}")
+        if self.loop_state == "disarmed":
+            notes.append("taken while disarmed")
+        elif self.loop_state != "armed":
+            notes.append(f"taken in {self.loop_state} (safe state)")
         if self.ended_by_fault:
             notes.append("ended by a fault")
         if self.cut:
