@@ -265,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
+
+    from ewbd import tune
+    tune.add_parsers(sub)  # `ewbd tune` and `ewbd robustness`
     return parser
 
 

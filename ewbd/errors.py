@@ -43,6 +43,12 @@ class InterfaceError(EwbdError):
     exit_code = 2
 
 
+class TuningInfeasible(EwbdError):
+    """`ewbd tune`: the constraints cannot be met within the bounds (the message gives the best found)."""
+
+    exit_code = 2
+
+
 class RunFaulted(EwbdError):
     """The run ended in the safe state because of a fault."""
 

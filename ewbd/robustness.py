@@ -1,0 +1,356 @@
+"""Linear analysis of the sampled loop, and ``ewbd robustness``.
+
+The loop analysed is the one the daemon runs: the plant discretized by zero-order hold
+at the loop period (``sim_backend.model.zoh``, the same matrices the engine steps) in
+series with the discrete controller whose coefficients ``ewbd.controller.PID`` computes
+(so the analysis sees the configured integral/derivative discretization). The
+measurement at tick k drives the command applied over [k, k+1): L(z) = C(z) P(z), with
+C(z) the feedback part of the controller, Kp + I(z) + D(z) (setpoint weight and
+derivative placement only add zeros from the reference; they move no pole and no
+margin).
+
+Method choices:
+
+- Frequency response: evaluated in state space, P(e^{jwT}) = C (zI - Ad)^-1 Bd, by
+  batched complex solves, never through a transfer-function polynomial (a 5th-order
+  polynomial of this stiff plant is ill-conditioned). The grid is logarithmic up to
+  Nyquist plus a dense patch around every lightly damped plant pole (the ~8 kHz screw
+  mode aliases into the band: at 1 kHz it appears near 206 rad/s with |z| = 1 - 1.6e-7;
+  its peak is narrow, so a log grid alone could step over it).
+- Margins: crossings located by sign change on the grid and refined by linear
+  interpolation in log w (|L| in dB, unwrapped phase); gain margin is the smallest over
+  the phase crossovers, phase margin the smallest over the gain crossovers, as
+  python-control's ``stability_margins`` reports them; the delay margin is PM / w_c.
+  The plant's response is computed once per (geometry, mu, rate) and reused for every
+  controller a tuner tries (only C(z), closed form, changes).
+- Closed-loop poles: eigenvalues of the 7-state closed-loop matrix (plant + integral and
+  filter states), not roots of a characteristic polynomial.
+- The friction at which the loop goes unstable: a scan of mu over [0.01, tan(alpha)) with
+  bisection on the spectral radius at each change of verdict (a loop may lose stability
+  towards low friction as well as towards high); the wedge self-locks at mu = tan(alpha), where the
+  linear model (and the 0 V safe state) stop holding, so the scan stops there.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ewbd.config import EwbdConfig
+from ewbd.controller import PID, ControllerParams
+from sim_backend.model import continuous_model, zoh
+from sim_backend.params import PlantParams
+
+GRID_POINTS = 1500
+GRID_MIN_RADPS = 1e-2
+RESONANCE_POINTS = 81   # dense points around each lightly damped pole
+LIGHT_DAMPING = 0.05    # poles with |z| above exp(-LIGHT_DAMPING * w_n T) get a dense patch
+
+
+@dataclass(frozen=True)
+class Margins:
+    gain_margin_db: float            # inf: the phase never crosses -180 deg
+    phase_margin_deg: float          # inf: |L| never crosses 1
+    delay_margin_s: float            # PM / w_c: the extra loop delay that destabilizes
+    gain_crossover_radps: float | None
+    phase_crossover_radps: float | None
+
+    def as_dict(self) -> dict:
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
+
+
+def controller_state_space(coeffs: dict[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(Ac, Bc, Cc, Dc) of the feedback part C(z) = Kp + I(z) + D(z) from ``PID.coefficients()``.
+
+    I(z) = (bi0 z + bi1)/(z - 1) = bi0 + (bi0 + bi1)/(z - 1) and
+    D(z) = (bd0 z + bd1)/(z + ad1) = bd0 + (bd1 - bd0 ad1)/(z + ad1): one state each."""
+    bi0, bi1, bd0, bd1, ad1 = (coeffs[k] for k in ("bi0", "bi1", "bd0", "bd1", "ad1"))
+    ac = np.diag([1.0, -ad1])
+    bc = np.ones((2, 1))
+    cc = np.array([[bi0 + bi1, bd1 - bd0 * ad1]])
+    dc = coeffs["kp"] + bi0 + bd0
+    return ac, bc, cc, dc
+
+
+def controller_response(coeffs: dict[str, float], z: np.ndarray) -> np.ndarray:
+    """C(z) on points z of the unit circle (vectorized, closed form)."""
+    zi = 1.0 / z
+    return (coeffs["kp"] + (coeffs["bi0"] + coeffs["bi1"] * zi) / (1.0 - zi)
+            + (coeffs["bd0"] + coeffs["bd1"] * zi) / (1.0 + coeffs["ad1"] * zi))
+
+
+class SampledPlant:
+    """The ZOH plant at one (geometry, mu, period) with its frequency response on a fixed grid."""
+
+    def __init__(self, params: PlantParams, dt_s: float, mu: float | None = None):
+        self.mu = params.mu if mu is None else mu
+        self.dt_s = dt_s
+        m = continuous_model(params, mu=self.mu)
+        self.ad, self.bd = zoh(m, dt_s)
+        self.c = m.C
+        self.w_radps = self._grid()
+        self.z = np.exp(1j * self.w_radps * dt_s)
+        self.response = self.evaluate(self.z)
+
+    def _grid(self) -> np.ndarray:
+        nyquist = math.pi / self.dt_s
+        w = [np.logspace(math.log10(GRID_MIN_RADPS), math.log10(nyquist), GRID_POINTS)]
+        for lam in np.linalg.eigvals(self.ad):
+            if lam == 0:
+                continue
+            s = np.log(complex(lam)) / self.dt_s  # the pole's continuous equivalent
+            wn, wp, sigma = abs(s), abs(s.imag), -s.real
+            if wp <= GRID_MIN_RADPS or wp >= nyquist:
+                continue
+            if sigma < LIGHT_DAMPING * wn:
+                # +-10 half-power widths, at least +-0.1 % in frequency; denser near the peak
+                half = max(10.0 * sigma, 1e-3 * wp)
+                u = np.linspace(-1.0, 1.0, RESONANCE_POINTS)
+                w.append(np.clip(wp + half * np.sign(u) * u ** 2, GRID_MIN_RADPS, nyquist))
+        return np.unique(np.concatenate(w))
+
+    def evaluate(self, z: np.ndarray) -> np.ndarray:
+        """P(z) = C (zI - Ad)^-1 Bd at each z (batched solve in state space)."""
+        n = self.ad.shape[0]
+        m = z[:, None, None] * np.eye(n)[None] - self.ad[None]
+        x = np.linalg.solve(m, np.broadcast_to(self.bd.astype(complex), (len(z), n, 1)))
+        return (self.c @ x)[:, 0, 0]
+
+    def loop_response(self, coeffs: dict[str, float]) -> np.ndarray:
+        return controller_response(coeffs, self.z) * self.response
+
+    def margins(self, coeffs: dict[str, float]) -> Margins:
+        return margins_from_response(self.w_radps, self.loop_response(coeffs))
+
+    def closed_loop_matrix(self, coeffs: dict[str, float]) -> np.ndarray:
+        ac, bc, cc, dc = controller_state_space(coeffs)
+        ad, bd, c = self.ad, self.bd, self.c
+        return np.block([[ad - dc * bd @ c, bd @ cc], [-bc @ c, ac]])
+
+    def closed_loop_poles(self, coeffs: dict[str, float]) -> np.ndarray:
+        return np.linalg.eigvals(self.closed_loop_matrix(coeffs))
+
+
+def _interp_log(w: np.ndarray, f: np.ndarray, j: int, level: float) -> float:
+    """w where f crosses ``level`` between grid points j and j+1, linear in log w."""
+    f0, f1 = f[j], f[j + 1]
+    frac = (level - f0) / (f1 - f0) if f1 != f0 else 0.0
+    lw = math.log(w[j]) + frac * (math.log(w[j + 1]) - math.log(w[j]))
+    return math.exp(lw)
+
+
+def margins_from_response(w: np.ndarray, loop: np.ndarray) -> Margins:
+    """Gain, phase and delay margins of a loop response sampled on an increasing grid w."""
+    mag_db = 20.0 * np.log10(np.abs(loop))
+    phase_deg = np.degrees(np.unwrap(np.angle(loop)))
+    gm, wpc = math.inf, None
+    # phase crossovers: phase through -180 + k 360
+    k = np.floor((phase_deg + 180.0) / 360.0)
+    for j in np.flatnonzero(np.diff(k) != 0):
+        level = 360.0 * max(k[j], k[j + 1]) - 180.0
+        wx = _interp_log(w, phase_deg, int(j), level)
+        frac = (math.log(wx) - math.log(w[j])) / (math.log(w[j + 1]) - math.log(w[j]))
+        g = -(mag_db[j] + frac * (mag_db[j + 1] - mag_db[j]))
+        if g < gm:
+            gm, wpc = g, wx
+    pm, wgc = math.inf, None
+    above = mag_db > 0.0
+    for j in np.flatnonzero(above[:-1] != above[1:]):
+        wx = _interp_log(w, mag_db, int(j), 0.0)
+        frac = (math.log(wx) - math.log(w[j])) / (math.log(w[j + 1]) - math.log(w[j]))
+        ph = phase_deg[j] + frac * (phase_deg[j + 1] - phase_deg[j])
+        p = (ph + 180.0 + 180.0) % 360.0 - 180.0  # 180 + phase, wrapped to [-180, 180)
+        if p < pm:
+            pm, wgc = p, wx
+    dm = math.radians(pm) / wgc if (wgc is not None and pm > 0) else (math.inf if wgc is None else 0.0)
+    return Margins(gm, pm, dm, wgc, wpc)
+
+
+def spectral_radius(plant: SampledPlant, coeffs: dict[str, float]) -> float:
+    return float(np.max(np.abs(plant.closed_loop_poles(coeffs))))
+
+
+def stability_boundaries(params: PlantParams, controller: ControllerParams, dt_s: float, points: int = 60,
+                         tol: float = 1e-4) -> dict:
+    """Where the closed loop is unstable (spectral radius >= 1) for mu in [0.01, tan(alpha)).
+
+    A scan on ``points`` values, each change of verdict refined by bisection to ``tol``. Returns
+    the unstable intervals, and the nearest boundary above and below the configured mu
+    (None: stable all the way to self-locking / down to 0.01)."""
+    coeffs = PID(controller, dt_s).coefficients()
+    t = math.tan(math.radians(params.alpha_deg))
+    mus = [float(m) for m in np.linspace(0.01, t * (1 - 1e-6), points)]
+
+    def unstable(mu: float) -> bool:
+        return spectral_radius(SampledPlant(params, dt_s, mu), coeffs) >= 1.0
+
+    verdict = [unstable(mu) for mu in mus]
+    edges = []  # (mu at the boundary, unstable above it)
+    for j in range(len(mus) - 1):
+        if verdict[j] != verdict[j + 1]:
+            lo, hi = mus[j], mus[j + 1]
+            while hi - lo > tol:
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if unstable(mid) == verdict[j] else (lo, mid)
+            edges.append((0.5 * (lo + hi), verdict[j + 1]))
+    intervals, start = [], (mus[0] if verdict[0] else None)
+    for mu, goes_unstable in edges:
+        if goes_unstable:
+            start = mu
+        else:
+            intervals.append([start, mu])
+            start = None
+    if start is not None:
+        intervals.append([start, t])
+    above = [lo for lo, hi in intervals if hi > params.mu and lo >= params.mu]
+    below = [hi for lo, hi in intervals if hi <= params.mu]
+    inside = any(lo <= params.mu < hi for lo, hi in intervals)
+    return {"mu_self_locking": t, "unstable_intervals": intervals, "unstable_at_configured_mu": inside,
+            "mu_unstable_above": min(above) if above else None, "mu_unstable_below": max(below) if below else None}
+
+
+def pole_summary(poles: np.ndarray, dt_s: float) -> dict:
+    """Spectral radius, the least damping ratio, and the poles as s = ln(z)/T (rad/s)."""
+    s = np.log(poles.astype(complex)) / dt_s
+    wn = np.abs(s)
+    zeta = np.where(wn > 0, -s.real / np.where(wn > 0, wn, 1.0), 1.0)
+    order = np.argsort(wn)
+    return {"spectral_radius": float(np.max(np.abs(poles))), "min_damping_ratio": float(np.min(zeta)),
+            "poles_z": [[float(p.real), float(p.imag)] for p in poles[order]],
+            "poles_s_radps": [[float(v.real), float(v.imag)] for v in s[order]]}
+
+
+# ---------------------------------------------------------------------------------------------
+# ewbd robustness
+
+
+def scenario_config(config: EwbdConfig, geometry: str, mu: float) -> EwbdConfig:
+    """The config at one (geometry, mu), validated through the one schema (self-locking refused there)."""
+    from ewbd.config import build_config
+    data = config.model_dump()
+    data["plant"]["geometry"] = geometry
+    data["plant"]["mu"] = float(mu)
+    data["plant"]["mu_table"] = None
+    return build_config(data, f"mu {mu:g} ({geometry})")
+
+
+def analyze(config: EwbdConfig, step_force_n: float, hold_s: float) -> dict:
+    """Step metrics (the engine), closed-loop poles and margins of the configured controller at ``config``'s plant."""
+    from ewbd.engine import simulate
+    from ewbd.metrics import metrics_of_result
+    from ewbd.profiles import STEP_DEFAULT_T_S, Profile
+    dt = config.dt_s
+    profile = Profile(f"step:{step_force_n:g}", (0.0, STEP_DEFAULT_T_S, STEP_DEFAULT_T_S, STEP_DEFAULT_T_S + hold_s),
+                      (0.0, 0.0, step_force_n, step_force_n))
+    result = simulate(config, profile)
+    apply = [s for s in metrics_of_result(result) if s.direction == "apply"]
+    m = apply[0].as_dict() if apply else {}
+    m["time_at_limit_s"] = float(np.count_nonzero(result.saturated) * dt)
+    plant = SampledPlant(config.plant, dt)
+    coeffs = PID(config.controller, dt).coefficients()
+    return {"geometry": config.plant.geometry, "mu": config.plant.mu, "step": m,
+            "margins": plant.margins(coeffs).as_dict(), "poles": pole_summary(plant.closed_loop_poles(coeffs), dt)}
+
+
+def robustness(config: EwbdConfig, mus: list[float], geometries: list[str]) -> dict:
+    from ewbd.errors import ConfigError
+    if not mus:
+        raise ConfigError("robustness: the friction set is empty (give at least one --mu)")
+    tun = config.tuning
+    rows = [analyze(scenario_config(config, g, mu), tun.step_force_n, tun.hold_s) for g in geometries for mu in mus]
+    limits = []
+    for g in geometries:
+        base = scenario_config(config, g, min(mus)).plant
+        base = base.model_copy(update={"mu": config.plant.mu})  # boundaries relative to the configured mu
+        limits.append({"geometry": g, "configured_mu": config.plant.mu,
+                       **stability_boundaries(base, config.controller, config.dt_s)})
+    return {"rate_hz": config.loop.rate_hz, "step_force_n": tun.step_force_n, "rows": rows, "limits": limits}
+
+
+def _fmt(x, spec: str, scale: float = 1.0) -> str:
+    return "-" if x is None else format(x * scale, spec)
+
+
+def format_robustness(rep: dict) -> str:
+    head = (f"{'geometry':<9} {'mu':>5} {'rise ms':>8} {'OS %':>6} {'settle ms':>9} {'sse N':>7} {'V pk':>6} "
+            f"{'lim ms':>6} {'I pk A':>6} {'GM dB':>6} {'PM deg':>6} {'DM ms':>6} {'wc r/s':>6} {'max|z|':>10} {'ζ min':>9}")
+    lines = [f"configured controller, {rep['step_force_n']:g} N step, {rep['rate_hz']:g} Hz", head]
+    for r in rep["rows"]:
+        s, mg, p = r["step"], r["margins"], r["poles"]
+        lines.append(f"{r['geometry']:<9} {r['mu']:>5.3f} {_fmt(s.get('rise_time_s'), '8.1f', 1e3)} "
+                     f"{s.get('overshoot_pct', 0):6.2f} {_fmt(s.get('settling_time_s'), '9.1f', 1e3)} "
+                     f"{s.get('steady_state_error_n', 0):7.2f} {s.get('peak_voltage_v', 0):6.2f} "
+                     f"{s['time_at_limit_s'] * 1e3:6.0f} {s.get('peak_current_a', 0):6.2f} "
+                     f"{_fmt(mg['gain_margin_db'], '6.2f')} {_fmt(mg['phase_margin_deg'], '6.1f')} "
+                     f"{_fmt(mg['delay_margin_s'], '6.1f', 1e3)} {_fmt(mg['gain_crossover_radps'], '6.2f')} "
+                     f"{p['spectral_radius']:10.8f} {p['min_damping_ratio']:9.2e}")
+    lines.append("closed-loop poles, s = ln(z)/T in rad/s, slowest first:")
+    for r in rep["rows"]:
+        ps = ", ".join(f"{re:.3g}{im:+.3g}j" for re, im in r["poles"]["poles_s_radps"])
+        lines.append(f"  {r['geometry']:<9} mu {r['mu']:.3f}: {ps}")
+    for lim in rep["limits"]:
+        iv = lim["unstable_intervals"]
+        where = ("the loop is stable for every mu in [0.01, tan(alpha))" if not iv else
+                 "the loop is unstable for mu in " + ", ".join(f"[{lo:.4f}, {hi:.4f})" for lo, hi in iv))
+        lines.append(f"{lim['geometry']}: the wedge self-locks at mu = tan(alpha) = {lim['mu_self_locking']:.4f}; "
+                     f"{where}")
+    return "\n".join(lines)
+
+
+def plot_robustness(config: EwbdConfig, rep: dict, path: str) -> None:
+    from ewbd.engine import simulate
+    from ewbd.errors import LogPathError
+    from ewbd.profiles import STEP_DEFAULT_T_S, Profile
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    tun = config.tuning
+    prof = Profile("step", (0.0, STEP_DEFAULT_T_S, STEP_DEFAULT_T_S, STEP_DEFAULT_T_S + tun.hold_s),
+                   (0.0, 0.0, tun.step_force_n, tun.step_force_n))
+    fig, ax = plt.subplots(2, 1, sharex=True, figsize=(10, 7), constrained_layout=True)
+    for r in rep["rows"]:
+        res = simulate(scenario_config(config, r["geometry"], r["mu"]), prof)
+        lab = f"{r['geometry']} mu {r['mu']:g}"
+        ax[0].plot(res.t_s, res.force_n, lw=1, label=lab)
+        ax[1].plot(res.t_s, res.voltage_cmd_v, lw=1, label=lab)
+    ax[0].plot(res.t_s, res.setpoint_n, "k--", lw=0.8, label="setpoint")
+    ax[0].set_ylabel("force [N]")
+    ax[1].set_ylabel("voltage cmd [V]")
+    ax[1].set_xlabel("time [s]")
+    ax[0].legend(fontsize=8)
+    for a in ax:
+        a.grid(True, alpha=0.3)
+    try:
+        fig.savefig(path, dpi=110)
+    except OSError as exc:
+        raise LogPathError(f"plot file {path}: cannot write ({exc.strerror or exc})") from None
+    finally:
+        plt.close(fig)
+
+
+def cmd_robustness(args) -> int:
+    from ewbd.config import load_config
+    config, _ = load_config(args.config, args.overrides)
+    mus = config.tuning.robustness_mu if args.mu is None else args.mu
+    geometries = args.geometry or ["optimized", "normal"]
+    rep = robustness(config, list(mus), list(geometries))
+    if args.plot:
+        plot_robustness(config, rep, args.plot)
+    print(json.dumps(rep, indent=2) if args.json else format_robustness(rep))
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("robustness", help="the configured controller across friction values and geometries")
+    p.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key (repeatable)")
+    p.add_argument("--mu", type=float, nargs="*", metavar="X", help="friction values (default: tuning.robustness_mu)")
+    p.add_argument("--geometry", nargs="+", choices=("optimized", "normal"), help="default: both")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plot", metavar="FILE.png")
+    p.set_defaults(func=cmd_robustness)

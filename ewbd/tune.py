@@ -1,0 +1,592 @@
+"""``ewbd tune``: constrained, optimization-based controller tuning on the simulation engine.
+
+Every candidate controller is judged as the daemon would run it: ``ewbd.engine.simulate``
+(the daemon's own ControlCycle on the model backend, at the configured loop rate) on the
+full-demand step, the step metrics of ``ewbd.metrics``, and the margins and closed-loop
+poles of the sampled loop (``ewbd.robustness``: ZOH plant x the discrete controller the
+PID class computes). One scenario is one (geometry, mu); with several, the tuning is
+robust: objective and constraints are taken in the worst case over the set.
+
+Method choices, and why:
+
+- Global search: scipy's differential evolution. The step metrics are piecewise-smooth
+  at best (rise and settling times jump when a sample crosses a band edge, the limit
+  switches on and off), so gradient methods stall; DE needs only values, is seeded
+  (reproducible) and evaluates a whole generation at once, which is what makes the
+  parallel evaluation cheap (one task per scenario and chunk of the generation, so the
+  inter-process traffic is a few arrays per generation, not one message per simulation).
+  The configured controller is one member of the first generation: the result is never
+  worse than what you start from (in the scalar below).
+- Constraints: a feasibility rule folded into one scalar (Deb 2000): a feasible candidate
+  scores its objective (small); an infeasible one scores PENALTY plus the sum of its
+  normalized violations (each violation divided by its target), so any feasible candidate
+  beats any infeasible one and infeasible ones are ranked by how far they miss.
+- Local refinement: Nelder-Mead from the best, on the same scalar (derivative-free, for the
+  same reason as above); bounded effort (``tuning.local_evaluations``).
+- Search space: kp, ki, kd, tf in log10 (they span decades); the setpoint weight linear.
+  Structure ``pid`` tunes the four gains and keeps setpoint weight, derivative placement
+  and anti-windup as configured; ``2dof`` also tunes the setpoint weight b and puts the
+  derivative on the measurement with conditional integration (clamping) anti-windup:
+  the set-point path and the feedback path are then shaped separately (the feedback part
+  sets margins and disturbance rejection, b and the absent derivative kick set the
+  reference response), and the integral does not wind up during the limited first ticks.
+- Zero steady-state error: the integral makes it structural for a stable loop; the
+  finite horizon is checked by |sse| (metrics: mean over the last 10 % of the hold)
+  within ``max_steady_state_error_pct`` of the step.
+- The result is rounded to 4 significant digits before its final evaluation, so the table
+  describes exactly the values printed (and ``--set`` on ``ewbd run`` reproduces them).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ewbd.config import EwbdConfig, TuningParams
+from ewbd.controller import PID, ControllerParams
+from ewbd.errors import ConfigError, TuningInfeasible
+
+PENALTY = 1.0e3
+SIGNIFICANT_DIGITS = 4
+LOG_KEYS = ("kp", "ki", "kd", "tf")
+# categorical keys: searched as integers (DE's integrality), index into the choices
+CHOICES = {"derivative_on": ("measurement", "error"), "anti_windup": ("none", "clamping", "back_calculation")}
+STRUCTURES = {"pid": LOG_KEYS, "2dof": LOG_KEYS + ("setpoint_weight", "derivative_on", "anti_windup")}
+GAIN_KEYS = ("kp", "ki", "kd", "tf", "setpoint_weight", "derivative_on", "anti_windup")
+
+# metric vector of one candidate at one scenario
+METRICS = ("overshoot_pct", "rise_time_s", "settling_time_s", "sse_pct", "peak_voltage_v", "time_at_limit_s",
+           "peak_current_a", "gain_margin_db", "phase_margin_deg", "delay_margin_s", "spectral_radius",
+           "itae", "iae", "gain_crossover_radps")
+_M = {name: i for i, name in enumerate(METRICS)}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    geometry: str
+    mu: float
+
+    @property
+    def label(self) -> str:
+        return f"{self.geometry} mu {self.mu:g}"
+
+
+# ---------------------------------------------------------------------------------------------
+# candidates
+
+
+def decode(x: np.ndarray, structure: str) -> dict[str, float | str]:
+    """Search vector -> controller keys (log10 for the gains and tf, an index for a choice)."""
+    out: dict[str, float | str] = {}
+    for k, v in zip(STRUCTURES[structure], x):
+        if k in LOG_KEYS:
+            out[k] = float(10.0 ** v)
+        elif k in CHOICES:
+            out[k] = CHOICES[k][int(np.clip(round(float(v)), 0, len(CHOICES[k]) - 1))]
+        else:
+            out[k] = float(v)
+    return out
+
+
+def encode(params: ControllerParams, structure: str) -> np.ndarray:
+    return np.array([math.log10(getattr(params, k)) if k in LOG_KEYS
+                     else CHOICES[k].index(getattr(params, k)) if k in CHOICES else getattr(params, k)
+                     for k in STRUCTURES[structure]], dtype=float)
+
+
+def search_bounds(tuning: TuningParams, structure: str) -> list[tuple[float, float]]:
+    b = tuning.bounds
+    return [(math.log10(getattr(b, k)[0]), math.log10(getattr(b, k)[1])) if k in LOG_KEYS
+            else (0.0, float(len(CHOICES[k]) - 1)) if k in CHOICES else tuple(getattr(b, k))
+            for k in STRUCTURES[structure]]
+
+
+def controller_params(base: ControllerParams, values: dict[str, float | str]) -> ControllerParams:
+    data = base.model_dump()
+    data.update(values)
+    return ControllerParams.model_validate(data)
+
+
+def rounded(values: dict[str, float | str]) -> dict[str, float | str]:
+    return {k: v if isinstance(v, str) else float(f"{v:.{SIGNIFICANT_DIGITS}g}") for k, v in values.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluation: one candidate at one scenario, through the engine
+
+
+def step_profile(tuning: TuningParams):
+    from ewbd.profiles import STEP_DEFAULT_T_S, Profile
+    t0 = STEP_DEFAULT_T_S  # the same step as `ewbd run`'s default profile step:F (at 0.1 s)
+    return Profile(f"step:{tuning.step_force_n:g}@{t0:g}", (0.0, t0, t0, t0 + tuning.hold_s),
+                   (0.0, 0.0, tuning.step_force_n, tuning.step_force_n))
+
+
+class Evaluator:
+    """The scenarios' configs and sampled plants, built once (in each worker process)."""
+
+    def __init__(self, config: EwbdConfig, scenarios: list[Scenario]):
+        from ewbd.robustness import SampledPlant, scenario_config
+        self.config = config
+        self.tuning = config.tuning
+        self.profile = step_profile(config.tuning)
+        self.configs = [scenario_config(config, s.geometry, s.mu) for s in scenarios]
+        self.plants = [SampledPlant(c.plant, c.dt_s) for c in self.configs]
+
+    def evaluate(self, si: int, params: ControllerParams) -> np.ndarray:
+        from ewbd.engine import simulate
+        from ewbd.metrics import metrics_of_result
+        cfg = self.configs[si].model_copy(update={"controller": params})
+        dt = cfg.dt_s
+        coeffs = PID(params, dt).coefficients()
+        plant = self.plants[si]
+        out = np.full(len(METRICS), np.inf)
+        radius = float(np.max(np.abs(plant.closed_loop_poles(coeffs))))
+        out[_M["spectral_radius"]] = radius
+        if not radius < 1.0:  # unstable: nothing else to measure (and the simulation would diverge)
+            out[_M["gain_margin_db"]] = out[_M["phase_margin_deg"]] = out[_M["delay_margin_s"]] = -np.inf
+            return out
+        mg = plant.margins(coeffs)
+        out[_M["gain_margin_db"]] = mg.gain_margin_db
+        out[_M["phase_margin_deg"]] = mg.phase_margin_deg
+        out[_M["delay_margin_s"]] = mg.delay_margin_s
+        out[_M["gain_crossover_radps"]] = np.nan if mg.gain_crossover_radps is None else mg.gain_crossover_radps
+        with np.errstate(all="ignore"):
+            res = simulate(cfg, self.profile)
+            steps = [s for s in metrics_of_result(res) if s.direction == "apply"]
+        if not steps or not np.all(np.isfinite(res.force_n)):
+            return out
+        s = steps[0]
+        size = s.to_n - s.from_n
+        out[_M["overshoot_pct"]] = s.overshoot_pct
+        out[_M["rise_time_s"]] = np.inf if s.rise_time_s is None else s.rise_time_s
+        out[_M["settling_time_s"]] = np.inf if s.settling_time_s is None else s.settling_time_s
+        out[_M["sse_pct"]] = abs(s.steady_state_error_n) / abs(size) * 100.0
+        out[_M["peak_voltage_v"]] = s.peak_voltage_v
+        out[_M["peak_current_a"]] = s.peak_current_a
+        out[_M["time_at_limit_s"]] = float(np.count_nonzero(res.saturated)) * dt
+        after = res.t_s >= s.t_step_s - 1e-12
+        t = res.t_s[after] - s.t_step_s
+        e = np.abs(res.setpoint_n[after] - res.force_n[after]) / abs(size)
+        out[_M["itae"]] = float(np.sum(t * e) * dt)   # s^2 (error normalized by the step)
+        out[_M["iae"]] = float(np.sum(e) * dt)         # s
+        return out
+
+
+_EVALUATOR: Evaluator | None = None
+
+
+def _init_worker(config: EwbdConfig, scenarios: list[Scenario]) -> None:
+    global _EVALUATOR
+    _EVALUATOR = Evaluator(config, scenarios)
+
+
+def _evaluate_chunk(si: int, structure: str, xs: np.ndarray) -> np.ndarray:
+    ev = _EVALUATOR
+    base = ev.config.controller
+    return np.array([ev.evaluate(si, controller_params(base, decode(x, structure))) for x in xs])
+
+
+# ---------------------------------------------------------------------------------------------
+# objective and constraints over the scenario set
+
+
+def violations(m: np.ndarray, tuning: TuningParams) -> dict[str, float]:
+    """Normalized violation of each constraint, worst case over the scenarios (m: scenarios x metrics)."""
+    def worst(name):
+        return float(np.max(m[:, _M[name]]))
+
+    def least(name):
+        return float(np.min(m[:, _M[name]]))
+
+    def over(value, limit):
+        if math.isnan(value):
+            return 10.0
+        return 0.0 if value <= limit else min(10.0, (value - limit) / max(abs(limit), 1e-9))
+
+    def under(value, limit):
+        if math.isnan(value):
+            return 10.0
+        return 0.0 if value >= limit else min(10.0, (limit - value) / max(abs(limit), 1.0))
+
+    v = {"stable": 0.0 if worst("spectral_radius") < 1.0 else 10.0,
+         "overshoot": over(worst("overshoot_pct"), tuning.max_overshoot_pct),
+         "rise": over(worst("rise_time_s"), tuning.max_rise_time_s),
+         "sse": over(worst("sse_pct"), tuning.max_steady_state_error_pct),
+         "voltage": over(worst("peak_voltage_v"), tuning.max_voltage_v),
+         "gain_margin": under(least("gain_margin_db"), tuning.min_gain_margin_db),
+         "phase_margin": under(least("phase_margin_deg"), tuning.min_phase_margin_deg)}
+    if tuning.max_settling_time_s is not None:
+        v["settling"] = over(worst("settling_time_s"), tuning.max_settling_time_s)
+    if tuning.max_time_at_limit_s is not None:
+        v["time_at_limit"] = over(worst("time_at_limit_s"), tuning.max_time_at_limit_s)
+    return v
+
+
+def objective_value(m: np.ndarray, tuning: TuningParams, objective: str) -> float:
+    col = {"itae": "itae", "iae": "iae", "settling": "settling_time_s"}[objective]
+    val = float(np.max(m[:, _M[col]]))
+    return val if math.isfinite(val) else PENALTY / 2
+
+
+def scalar(m: np.ndarray, tuning: TuningParams, objective: str) -> float:
+    total = sum(violations(m, tuning).values())
+    return objective_value(m, tuning, objective) if total == 0.0 else PENALTY + total
+
+
+# ---------------------------------------------------------------------------------------------
+# the search
+
+
+class _Pool:
+    """Scenario-parallel evaluation of a batch of candidates (in-process with one worker)."""
+
+    def __init__(self, config: EwbdConfig, scenarios: list[Scenario], workers: int):
+        self.n = len(scenarios)
+        self.workers = workers
+        self.evaluations = 0
+        if workers > 1:
+            self.ex = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
+                                          initargs=(config, scenarios))
+        else:
+            self.ex = None
+            _init_worker(config, scenarios)
+
+    def metrics(self, structure: str, xs: np.ndarray) -> np.ndarray:
+        """(candidates, scenarios, metrics) for the candidates in rows of xs."""
+        xs = np.atleast_2d(xs)
+        self.evaluations += len(xs) * self.n
+        out = np.empty((len(xs), self.n, len(METRICS)))
+        if self.ex is None:
+            for si in range(self.n):
+                out[:, si] = _evaluate_chunk(si, structure, xs)
+            return out
+        # split each scenario's batch so that every worker has work even with fewer scenarios than workers
+        parts = max(1, min(len(xs), math.ceil(2 * self.workers / self.n)))
+        chunks = np.array_split(np.arange(len(xs)), parts)
+        futs = [(si, idx, self.ex.submit(_evaluate_chunk, si, structure, xs[idx]))
+                for si in range(self.n) for idx in chunks if len(idx)]
+        for si, idx, f in futs:
+            out[idx, si] = f.result()
+        return out
+
+    def close(self) -> None:
+        if self.ex is not None:
+            self.ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _progress(total: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, desc="ewbd tune", unit="gen", file=sys.stderr, leave=False, dynamic_ncols=True)
+
+
+def scenarios_of(config: EwbdConfig, mus: list[float] | None, geometries: list[str] | None) -> list[Scenario]:
+    tun = config.tuning
+    mus = list(tun.mu if mus is None else mus)
+    if not mus:
+        raise ConfigError("tune: the friction set is empty (give at least one --mu, or tuning.mu)")
+    geos = list(geometries or tun.geometries or [config.plant.geometry])
+    out = []
+    for g in geos:
+        for mu in mus:
+            s = Scenario(g, float(mu))
+            if s not in out:
+                out.append(s)
+    return out
+
+
+def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = None, structure: str | None = None,
+         progress: bool = False) -> dict:
+    """Search, refine, round; then evaluate the tuned and the configured controller at every scenario."""
+    from scipy.optimize import differential_evolution, minimize
+    from ewbd.robustness import scenario_config
+    tun = config.tuning
+    objective = objective or tun.objective
+    structure = structure or tun.structure
+    for s in scenarios:  # a self-locking mu (or bad geometry) is refused here, before any process starts
+        scenario_config(config, s.geometry, s.mu)
+    workers = tun.workers or os.cpu_count() or 1
+    bounds = search_bounds(tun, structure)
+    lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
+    x0 = np.clip(encode(config.controller, structure) if config.controller.kp > 0 and config.controller.ki > 0
+                 and config.controller.kd > 0 and config.controller.tf > 0 else (lo + hi) / 2, lo, hi)
+    t_start = time.perf_counter()
+    pool = _Pool(config, scenarios, workers)
+    bar = _progress(tun.generations + (1 if tun.local_evaluations else 0), progress)
+    best = {"f": math.inf, "x": x0}
+
+    def batch(xs: np.ndarray) -> np.ndarray:
+        m = pool.metrics(structure, xs)
+        f = np.array([scalar(mi, tun, objective) for mi in m])
+        j = int(np.argmin(f))
+        if f[j] < best["f"]:
+            best.update(f=float(f[j]), x=np.array(xs[j]))
+        return f
+
+    try:
+        popsize = max(1, math.ceil(tun.population / len(bounds)))
+        integral = np.array([k in CHOICES for k in STRUCTURES[structure]])
+        de = differential_evolution(
+            lambda X: batch(X.T), bounds, vectorized=True, updating="deferred", popsize=popsize,
+            maxiter=tun.generations, seed=tun.seed, polish=False, x0=x0, tol=0.0, atol=0.0, mutation=(0.5, 1.0),
+            recombination=0.7, integrality=integral, callback=(lambda *a, **k: bar.update(1) if bar is not None else None))
+        x_best = de.x if de.fun <= best["f"] else best["x"]
+        if tun.local_evaluations:
+            if bar is not None:
+                bar.set_description("ewbd tune (refining)")
+
+            cont = ~integral  # the choices stay as the global search left them
+
+            def full(xc):
+                x = x_best.copy()
+                x[cont] = np.clip(xc, lo[cont], hi[cont])
+                return x
+
+            def f1(xc):
+                return float(batch(full(xc)[None])[0])
+            start = x_best[cont]
+            loc = minimize(f1, start, method="Nelder-Mead",
+                           options={"maxfev": tun.local_evaluations, "xatol": 1e-4, "fatol": 1e-6,
+                                    "initial_simplex": _simplex(start, lo[cont], hi[cont])})
+            if bar is not None:
+                bar.update(1)
+            if loc.fun < f1(start):
+                x_best = full(loc.x)
+        values = rounded(decode(x_best, structure))
+        tuned = controller_params(config.controller, values)
+        tuned_m = pool.metrics(structure, encode(tuned, structure)[None])[0]
+        evaluations = pool.evaluations
+    finally:
+        if bar is not None:
+            bar.close()
+        pool.close()
+    elapsed = time.perf_counter() - t_start
+    ev = Evaluator(config, scenarios)
+    base_m = np.array([ev.evaluate(i, config.controller) for i in range(len(scenarios))])
+    gains = {k: getattr(tuned, k) for k in GAIN_KEYS}
+    viol = violations(tuned_m, tun)
+    return {
+        "gains": gains,
+        "set": [f"controller.{k}={_yaml_value(v)}" for k, v in gains.items()],
+        "objective": objective, "structure": structure,
+        "objective_value": {"tuned": objective_value(tuned_m, tun, objective),
+                            "configured": objective_value(base_m, tun, objective)},
+        "feasible": {"tuned": sum(viol.values()) == 0.0,
+                     "configured": sum(violations(base_m, tun).values()) == 0.0},
+        "violations": {k: v for k, v in viol.items() if v > 0},
+        "targets": _targets(tun),
+        "table": [_row(s, "tuned", tuned_m[i]) for i, s in enumerate(scenarios)]
+        + [_row(s, "configured", base_m[i]) for i, s in enumerate(scenarios)],
+        "worst": {"tuned": _worst(tuned_m), "configured": _worst(base_m)},
+        "rate_hz": config.loop.rate_hz, "step_force_n": tun.step_force_n,
+        "evaluations": evaluations, "workers": workers, "elapsed_s": elapsed,
+    }
+
+
+def _simplex(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """A starting simplex of 5 % of each range around x (inside the bounds)."""
+    pts = [x]
+    for i in range(len(x)):
+        p = x.copy()
+        d = 0.05 * (hi[i] - lo[i])
+        p[i] = x[i] + d if x[i] + d <= hi[i] else x[i] - d
+        pts.append(p)
+    return np.array(pts)
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def _row(s: Scenario, which: str, m: np.ndarray) -> dict:
+    return {"controller": which, "geometry": s.geometry, "mu": s.mu,
+            **{name: _finite(m[i]) for i, name in enumerate(METRICS)}}
+
+
+def _worst(m: np.ndarray) -> dict:
+    w = {}
+    for name in METRICS:
+        col = m[:, _M[name]]
+        fn = np.min if name in ("gain_margin_db", "phase_margin_deg", "delay_margin_s") else np.max
+        w[name] = _finite(fn(col))
+    return w
+
+
+def _targets(tun: TuningParams) -> dict:
+    return {"max_overshoot_pct": tun.max_overshoot_pct, "max_rise_time_s": tun.max_rise_time_s,
+            "max_settling_time_s": tun.max_settling_time_s, "max_steady_state_error_pct": tun.max_steady_state_error_pct,
+            "max_voltage_v": tun.max_voltage_v, "max_time_at_limit_s": tun.max_time_at_limit_s,
+            "min_gain_margin_db": tun.min_gain_margin_db, "min_phase_margin_deg": tun.min_phase_margin_deg}
+
+
+def _yaml_value(v) -> str:
+    return v if isinstance(v, str) else repr(float(v))
+
+
+# ---------------------------------------------------------------------------------------------
+# output
+
+
+def config_snippet(result: dict) -> str:
+    lines = [f"# ewbd tune: {result['structure']}, objective {result['objective']}, worst case over "
+             + ", ".join(sorted({f"{r['geometry']} mu {r['mu']:g}" for r in result['table']})),
+             "controller:"]
+    lines += [f"  {k}: {_yaml_value(v)}" for k, v in result["gains"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def _ms(x) -> str:
+    return "-" if x is None else f"{x * 1e3:.1f}"
+
+
+def _f(x, spec) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+TABLE_HEAD = (f"{'controller':<10} {'geometry':<9} {'mu':>5} {'rise ms':>7} {'OS %':>5} {'settle ms':>9} "
+              f"{'sse %':>6} {'V pk':>5} {'lim ms':>6} {'I pk A':>6} {'GM dB':>5} {'PM deg':>6} {'DM ms':>6}")
+
+
+def format_row(r: dict) -> str:
+    return (f"{r['controller']:<10} {r['geometry']:<9} {r['mu']:>5.3f} {_ms(r['rise_time_s']):>7} "
+            f"{_f(r['overshoot_pct'], '5.2f')} {_ms(r['settling_time_s']):>9} {_f(r['sse_pct'], '6.3f')} "
+            f"{_f(r['peak_voltage_v'], '5.2f')} {_f(r['time_at_limit_s'] and r['time_at_limit_s'] * 1e3, '6.0f')} "
+            f"{_f(r['peak_current_a'], '6.2f')} {_f(r['gain_margin_db'], '5.1f')} {_f(r['phase_margin_deg'], '6.1f')} "
+            f"{_ms(r['delay_margin_s']):>6}")
+
+
+def format_result(result: dict) -> str:
+    t = result["targets"]
+    tgt = (f"targets: OS <= {t['max_overshoot_pct']:g} %, rise <= {t['max_rise_time_s'] * 1e3:g} ms"
+           + (f", settling <= {t['max_settling_time_s'] * 1e3:g} ms" if t["max_settling_time_s"] else "")
+           + f", |V| <= {t['max_voltage_v']:g} V, |sse| <= {t['max_steady_state_error_pct']:g} %, "
+           f"GM >= {t['min_gain_margin_db']:g} dB, PM >= {t['min_phase_margin_deg']:g} deg")
+    ov = result["objective_value"]
+    lines = [config_snippet(result).rstrip(), "",
+             f"step {result['step_force_n']:g} N at {result['rate_hz']:g} Hz; {tgt}", TABLE_HEAD]
+    lines += [format_row(r) for r in result["table"]]
+    wt, wc = result["worst"]["tuned"], result["worst"]["configured"]
+    for name, w in (("worst tuned", wt), ("worst conf.", wc)):
+        lines.append(format_row({"controller": name.split()[1], "geometry": "worst", "mu": float("nan"), **w})
+                     .replace("  nan", "    -", 1))
+    lines.append(f"objective {result['objective']} (worst case): tuned {ov['tuned']:.5g}, configured "
+                 f"{ov['configured']:.5g}; constraints met: tuned {'yes' if result['feasible']['tuned'] else 'NO'}, "
+                 f"configured {'yes' if result['feasible']['configured'] else 'no'}")
+    lines.append(f"{result['evaluations']} simulations in {result['elapsed_s']:.1f} s on {result['workers']} "
+                 f"process(es)")
+    lines.append("apply: " + " ".join(f"--set {s}" for s in result["set"]))
+    return "\n".join(lines)
+
+
+def infeasible_message(result: dict) -> str:
+    names = {"overshoot": ("overshoot_pct", "%", 1), "rise": ("rise_time_s", "ms", 1e3),
+             "settling": ("settling_time_s", "ms", 1e3), "sse": ("sse_pct", "%", 1),
+             "voltage": ("peak_voltage_v", "V", 1), "time_at_limit": ("time_at_limit_s", "ms", 1e3),
+             "gain_margin": ("gain_margin_db", "dB", 1), "phase_margin": ("phase_margin_deg", "deg", 1),
+             "stable": ("spectral_radius", "", 1)}
+    w = result["worst"]["tuned"]
+    parts = []
+    for k in result["violations"]:
+        col, unit, sc = names[k]
+        v = w[col]
+        parts.append(f"{k} {'unbounded' if v is None else format(v * sc, '.4g')}{(' ' + unit) if unit else ''}")
+    gains = ", ".join(f"{k}={_yaml_value(v)}" for k, v in result["gains"].items()
+                      if k in STRUCTURES[result["structure"]])
+    return (f"tune: the constraints cannot be met for {', '.join(sorted({str(r['mu']) for r in result['table']}))}"
+            f" within the bounds; best found ({gains}) misses: {'; '.join(parts)} (worst case)")
+
+
+def plot_result(config: EwbdConfig, result: dict, scenarios: list[Scenario], path: str) -> None:
+    from ewbd.engine import simulate
+    from ewbd.errors import LogPathError
+    from ewbd.robustness import scenario_config
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    profile = step_profile(config.tuning)
+    tuned = controller_params(config.controller, result["gains"])
+    fig, ax = plt.subplots(2, 1, sharex=True, figsize=(10, 7), constrained_layout=True)
+    for i, s in enumerate(scenarios):
+        for which, params, style in (("tuned", tuned, "-"), ("configured", config.controller, ":")):
+            cfg = scenario_config(config, s.geometry, s.mu).model_copy(update={"controller": params})
+            r = simulate(cfg, profile)
+            ax[0].plot(r.t_s, r.force_n, style, color=f"C{i}", lw=1.1, label=f"{which}, {s.label}")
+            ax[1].plot(r.t_s, r.voltage_cmd_v, style, color=f"C{i}", lw=1.0)
+    ax[0].plot(r.t_s, r.setpoint_n, "k--", lw=0.8, label="setpoint")
+    ax[0].set_ylabel("force [N]")
+    ax[0].legend(fontsize=8)
+    ax[1].set_ylabel("voltage cmd [V]")
+    ax[1].set_xlabel("time [s]")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+    fig.suptitle(f"ewbd tune: {result['structure']}, {result['objective']}")
+    try:
+        fig.savefig(path, dpi=110)
+    except OSError as exc:
+        raise LogPathError(f"plot file {path}: cannot write ({exc.strerror or exc})") from None
+    finally:
+        plt.close(fig)
+
+
+def write_snippet(result: dict, path: str, force: bool) -> None:
+    from ewbd.errors import LogPathError
+    p = Path(path)
+    if p.exists() and not force:
+        raise LogPathError(f"--write {path}: exists (give --force to overwrite)")
+    try:
+        p.write_text(config_snippet(result))
+    except OSError as exc:
+        raise LogPathError(f"--write {path}: cannot write ({exc.strerror or exc})") from None
+
+
+def cmd_tune(args) -> int:
+    from ewbd.config import load_config
+    extra = []
+    if args.objective:
+        extra.append(f"tuning.objective={args.objective}")
+    if args.structure:
+        extra.append(f"tuning.structure={args.structure}")
+    config, _ = load_config(args.config, list(args.overrides) + extra)
+    scenarios = scenarios_of(config, args.mu, args.geometry)
+    if args.write and Path(args.write).exists() and not args.force:
+        from ewbd.errors import LogPathError
+        raise LogPathError(f"--write {args.write}: exists (give --force to overwrite)")
+    result = tune(config, scenarios, progress=sys.stderr.isatty() and not args.json)
+    if not result["feasible"]["tuned"]:
+        raise TuningInfeasible(infeasible_message(result))
+    if args.write:
+        write_snippet(result, args.write, args.force)
+    if args.plot:
+        plot_result(config, result, scenarios, args.plot)
+    print(json.dumps(result, indent=2) if args.json else format_result(result))
+    return 0
+
+
+def add_parsers(subparsers) -> None:
+    """Register ``tune`` and ``robustness`` on the ``ewbd`` command line."""
+    from ewbd import robustness
+    p = subparsers.add_parser("tune", help="constrained controller tuning on the simulation engine (robust over mu)")
+    p.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key, e.g. tuning.max_overshoot_pct=3 (repeatable)")
+    p.add_argument("--mu", type=float, nargs="*", metavar="X", help="friction values (default: tuning.mu)")
+    p.add_argument("--geometry", nargs="+", choices=("optimized", "normal"),
+                   help="geometries in the set (default: tuning.geometries, else plant.geometry)")
+    p.add_argument("--objective", choices=("itae", "iae", "settling"), help="default: tuning.objective")
+    p.add_argument("--structure", choices=tuple(STRUCTURES), help="default: tuning.structure")
+    p.add_argument("--write", metavar="FILE.yaml", help="save the controller: snippet (refuses to overwrite)")
+    p.add_argument("--force", action="store_true", help="let --write overwrite an existing file")
+    p.add_argument("--plot", metavar="FILE.png", help="step responses, tuned vs configured")
+    p.add_argument("--json", action="store_true", help='one JSON object: {"gains": ..., "table": [...], ...}')
+    p.set_defaults(func=cmd_tune)
+    robustness.add_parser(subparsers)
