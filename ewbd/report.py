@@ -185,11 +185,17 @@ def format_report(rep: dict, steps: list[ReportStep]) -> str:
     faults = rep["faults"]
     lines.append(f"faults: {len(faults)}" + "".join(f"\n  {e['t_s']:9.3f} s  {e['message']}" for e in faults))
     events = rep["events"]
+    # overruns can be hundreds a minute on a loaded machine: one line for them, each in --json
+    overruns = [e for e in events if e["name"] == "overrun"]
+    listed = [e for e in events if e["name"] != "overrun"]
     lines.append(f"events: {len(events)}")
-    for e in events[:TEXT_EVENTS_MAX]:
+    for e in listed[:TEXT_EVENTS_MAX]:
         lines.append(f"  {e['t_s']:9.3f} s  {e['level']:<7}  {e['name']}: {e['message']}")
-    if len(events) > TEXT_EVENTS_MAX:
-        lines.append(f"  ... {len(events) - TEXT_EVENTS_MAX} more (--json lists all)")
+    if len(listed) > TEXT_EVENTS_MAX:
+        lines.append(f"  ... {len(listed) - TEXT_EVENTS_MAX} more (--json lists all)")
+    if overruns:
+        lines.append(f"  {len(overruns)} overrun warnings from {overruns[0]['t_s']:.3f} s to {overruns[-1]['t_s']:.3f} s "
+                     "(--json lists each)")
     return "\n".join(lines)
 
 

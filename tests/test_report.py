@@ -211,3 +211,16 @@ def test_report_of_a_missing_file_or_a_directory(tmp_path):
             load(target)
         p = _run(["report", str(target)])
         assert p.returncode == 2 and p.stderr.strip() == f"ewbd: error: log file {target}: {reason}"
+
+
+def test_overrun_warnings_are_one_line_in_text_and_each_in_json(tmp_path):
+    ticks = [_tick(i, 0.0, 0.0, "armed") for i in range(500)]
+    events = [(0, 2, "state", "armed")] + [(k, 3, "overrun", f"tick {k} overran: skipped 1 period(s)")
+                                           for k in range(10, 410, 2)]
+    log = _write(tmp_path / "late.mcap", ticks, events)
+    p = _run(["report", str(log)])
+    assert p.returncode == 0, p.stderr
+    assert "overran" not in p.stdout
+    assert "  200 overrun warnings from 0.010 s to 0.408 s (--json lists each)" in p.stdout.splitlines()
+    rep = json.loads(_run(["report", str(log), "--json"]).stdout)
+    assert sum(e["name"] == "overrun" for e in rep["events"]) == 200 and rep["faults"] == []
