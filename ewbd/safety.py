@@ -39,20 +39,21 @@ MIN_TIMEOUT_PERIODS = 3
 
 def check_timeouts_fit_rate(config) -> None:
     """Refuse a bus configuration whose timeouts cannot hold at its loop rate (``ConfigError``
-    naming the keys and the rate): telemetry and commands are sent once per period, so a
-    timeout shorter than a few periods faults on the first late frame."""
-    rate = config.loop.rate_hz
-    need_s = MIN_TIMEOUT_PERIODS / rate
-    bad = [f"can.{key} {getattr(config.can, key):g} s" for key in ("telemetry_timeout_s", "command_timeout_s")
-           if getattr(config.can, key) < need_s - 1e-12]
-    if bad:
-        raise ConfigError(f"{' and '.join(bad)} shorter than {MIN_TIMEOUT_PERIODS} periods at loop.rate_hz "
-                          f"{rate:g} ({need_s * 1e3:g} ms): raise the timeout(s) or the rate")
+    naming the keys and the rate). Frames are sent once per period (telemetry, commands) or
+    per DRV_Status cycle, so a timeout shorter than a few of them faults on the first late
+    frame. (The firmware's command watchdog bounds the rate in the config schema itself.)"""
     from firmware_protocol.codec import get_protocol
-    status_s = get_protocol().cycle_time_s("DRV_Status", rate)
-    if status_s and config.can.heartbeat_timeout_s < MIN_TIMEOUT_PERIODS * status_s - 1e-12:
-        raise ConfigError(f"can.heartbeat_timeout_s {config.can.heartbeat_timeout_s:g} s shorter than "
-                          f"{MIN_TIMEOUT_PERIODS} DRV_Status cycles ({MIN_TIMEOUT_PERIODS * status_s * 1e3:g} ms)")
+    rate = config.loop.rate_hz
+    proto = get_protocol()
+    bad = []
+    for key, frame in (("telemetry_timeout_s", "DRV_Telemetry"), ("heartbeat_timeout_s", "DRV_Status")):
+        cycle_s = proto.cycle_time_s(frame, rate)
+        value = getattr(config.can, key)
+        if cycle_s and value < MIN_TIMEOUT_PERIODS * cycle_s - 1e-12:
+            bad.append(f"can.{key} {value:g} s is shorter than {MIN_TIMEOUT_PERIODS} {frame} cycles "
+                       f"({MIN_TIMEOUT_PERIODS * cycle_s * 1e3:g} ms)")
+    if bad:
+        raise ConfigError(f"{'; '.join(bad)} at loop.rate_hz {rate:g}: raise the timeout or the rate")
 
 
 class Safety:

@@ -34,7 +34,7 @@ def _handle_with_stall(self, req):
         def stall(runner, now_s):
             runner.cycle.driver = _StallOnce(runner.cycle, seconds)
             return {"ok": True}
-        return self._call_loop(stall)
+        return self._submit(stall)
     return _handle(self, req)
 
 

@@ -12,6 +12,7 @@ from collections import deque
 import threading
 import time
 from array import array
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from ewbd.loop.clock import Deadlines
@@ -140,8 +141,9 @@ class LoopRunner:
         # a simulated clock is on time by construction
         self.arm_after_ticks = 0 if getattr(clock, "simulated", False) else arm_after_ticks
         self.on_time_ticks = 0  # consecutive ticks without an overrun
-        self._estop_req, self._estop_ack = threading.Event(), threading.Event()
-        self._disarm_req, self._disarm_ack = threading.Event(), threading.Event()
+        self._estop_req, self._disarm_req = threading.Event(), threading.Event()
+        self._estop_done: deque = deque()  # callbacks of the requesters (deque: thread-safe appends)
+        self._disarm_done: deque = deque()
         self._lat = _Ring(stats_capacity)
         self._comp = _Ring(stats_capacity)
         self._read = _Ring(stats_capacity)   # per phase: read (driver), update (safety + PID), write
@@ -211,35 +213,36 @@ class LoopRunner:
         self.safety.latch(kind, cause)
         self.event(t_s, ERROR, "fault", f"{kind}: {cause}")
 
-    def estop(self, t_s: float, why: str = "requested by an operator") -> None:
+    def estop(self, t_s: float, why: str = "E-stop requested by an operator") -> None:
         """PC_EStop on the bus, the safe state, latched until a reset."""
         try:
-            sent = self.driver.estop()
+            self.driver.estop()
         except Exception as exc:  # noqa: BLE001  the safe state follows anyway
-            sent, why = False, f"{why}; PC_EStop not sent: {exc}"
-        self._fault(t_s, "estop", why if sent or "not sent" in why else f"{why} (backend has no E-stop frame)")
+            why = f"{why}; the E-stop frame could not be sent: {exc}"
+        if self.safety.fault_kind != "estop":  # latched already: the frame again, nothing else
+            self._fault(t_s, "estop", why)
 
     # --- urgent requests from other threads: never queued, applied at the next tick ---
-    def request_estop(self, timeout_s: float) -> bool:
-        """Flag an E-stop; True once the loop has applied it (within ``timeout_s``)."""
-        self._estop_ack.clear()
+    def request_estop(self, done: "Callable[[str], None] | None" = None) -> None:
+        """Flag an E-stop (any thread, never blocks); ``done(state)`` is called from the loop
+        thread once it is applied."""
+        if done is not None:
+            self._estop_done.append(done)
         self._estop_req.set()
-        return self._estop_ack.wait(timeout_s)
 
-    def request_disarm(self, timeout_s: float) -> bool:
-        self._disarm_ack.clear()
+    def request_disarm(self, done: "Callable[[str], None] | None" = None) -> None:
+        if done is not None:
+            self._disarm_done.append(done)
         self._disarm_req.set()
-        return self._disarm_ack.wait(timeout_s)
 
     def _urgent(self, now_s: float) -> None:
-        if self._estop_req.is_set():
-            self._estop_req.clear()
-            self.estop(now_s)
-            self._estop_ack.set()
-        if self._disarm_req.is_set():
-            self._disarm_req.clear()
-            self.disarm(now_s, "requested")
-            self._disarm_ack.set()
+        for req, apply, waiting in ((self._estop_req, self.estop, self._estop_done),
+                                    (self._disarm_req, lambda t: self.disarm(t, "requested"), self._disarm_done)):
+            if req.is_set():
+                req.clear()
+                apply(now_s)
+                while waiting:
+                    waiting.popleft()(self.safety.state.value)
 
     # --- the tick's phases ---
     def _supervise(self, s, health, now_s: float, k: int) -> bool:

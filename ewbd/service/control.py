@@ -2,7 +2,12 @@
 
 Line-delimited JSON: one request object per line in, one reply object per line out, in
 order (an empty line too gets an error reply). The handler (the daemon's: validate, hand to the loop through a bounded queue)
-runs in the server thread and must not block.
+runs in the server thread and must not block: it returns the reply, or a
+``concurrent.futures.Future`` of it that another thread (the loop) resolves. While a
+client's reply is pending, its further lines wait (replies stay in order) and every other
+client is served; a reply not resolved within ``reply_timeout_s`` is answered with an
+error. So a stalled loop never stalls the server: an E-stop from another client is read
+and flagged at once.
 
 Nothing a client does can stall the server or another client:
 
@@ -34,6 +39,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
 
 from ewbd.errors import ConfigError
@@ -59,6 +65,7 @@ class ServerStats:
     dropped_backlog: int = 0
     dropped_idle: int = 0
     throttled_rounds: int = 0  # rounds cut short by max_requests_per_s
+    reply_timeouts: int = 0  # deferred replies not resolved within reply_timeout_s
 
 
 def _reject_constant(name: str):
@@ -70,7 +77,7 @@ def _dumps(obj: dict) -> bytes:
 
 
 class _Client:
-    __slots__ = ("sock", "fd", "inbuf", "outbuf", "last_active", "closing", "events", "tail_error")
+    __slots__ = ("sock", "fd", "inbuf", "outbuf", "last_active", "closing", "events", "tail_error", "waiting")
 
     def __init__(self, sock: socket.socket, now: float):
         self.sock = sock
@@ -81,13 +88,15 @@ class _Client:
         self.closing = False  # no more reading: answer the complete lines, flush, then close
         self.events = selectors.EVENT_READ
         self.tail_error: bytes | None = None  # sent after the complete lines are answered
+        self.waiting: tuple[Future, float, object] | None = None  # (reply, deadline, request id)
 
 
 class ControlServer:
-    def __init__(self, path: str, handler: Callable[[dict], dict], *, mode: int = 0o660, group: str | int | None = None,
+    def __init__(self, path: str, handler: Callable[[dict], "dict | Future"], *, mode: int = 0o660,
+                 group: str | int | None = None,
                  max_clients: int = 64, max_line_bytes: int = 65536, client_timeout_s: float = 10.0,
                  max_reply_backlog_bytes: int = 1 << 20, max_requests_per_round: int = 32,
-                 max_requests_per_s: float = 20000.0):
+                 max_requests_per_s: float = 20000.0, reply_timeout_s: float = 2.0):
         self.path = os.fspath(path)
         self.handler = handler
         self.mode = mode
@@ -98,7 +107,9 @@ class ControlServer:
         self.max_reply_backlog_bytes = max_reply_backlog_bytes
         self.max_requests_per_round = max(1, max_requests_per_round)
         self.max_requests_per_s = max_requests_per_s
+        self.reply_timeout_s = reply_timeout_s
         self.stats = ServerStats()
+        self._waiting: dict[int, _Client] = {}  # clients with a deferred reply outstanding
         self._sel: selectors.BaseSelector | None = None
         self._lsock: socket.socket | None = None
         self._wake_r: socket.socket | None = None
@@ -286,6 +297,8 @@ class ControlServer:
                 timeout = max(0.0005, (1 - budget) / self.max_requests_per_s)
             else:
                 timeout = sweep_every
+            if self._waiting:
+                timeout = min(timeout, 0.05)  # deferred replies: resolved ones are woken, timeouts polled
             for key, events in sel.select(timeout):
                 if key.data == "wake":
                     try:
@@ -303,6 +316,8 @@ class ControlServer:
                     self._flush(c)
                 if events & selectors.EVENT_READ and c.fd in self._clients and not c.closing:
                     self._read(c)
+            if self._waiting:
+                self._collect_replies(time.monotonic())
             # handle complete lines, a few per client per round (fair), within the rate budget
             n = len(self._pending)
             for _ in range(n):
@@ -310,13 +325,13 @@ class ControlServer:
                     self.stats.throttled_rounds += 1
                     break
                 c = self._pending.popleft()
-                if c.fd not in self._clients:
-                    continue
+                if c.fd not in self._clients or c.waiting is not None:
+                    continue  # (a waiting client is pended again when its reply is in)
                 done = self._handle_lines(c, int(min(self.max_requests_per_round, budget))
                                           if self.max_requests_per_s else self.max_requests_per_round)
                 budget -= done
                 if c.fd in self._clients:
-                    if b"\n" in c.inbuf:
+                    if b"\n" in c.inbuf and c.waiting is None:
                         self._pending.append(c)
                     self._flush(c)
             now = time.monotonic()
@@ -383,11 +398,44 @@ class ControlServer:
                 c.tail_error = None
         self._flush(c)  # (re)computes what to wait for: no reading while the input buffer is full
 
+    def _collect_replies(self, now: float) -> None:
+        for fd, c in list(self._waiting.items()):
+            fut, deadline, rid = c.waiting
+            if fut.done():
+                try:
+                    rep = fut.result()
+                except Exception as exc:  # noqa: BLE001
+                    rep = {"ok": False, "error": f"internal error: {type(exc).__name__}: {str(exc)[:200]}"}
+            elif now >= deadline:
+                self.stats.reply_timeouts += 1
+                rep = {"ok": False, "error": f"the control loop did not answer within {self.reply_timeout_s:g} s"}
+            else:
+                continue
+            del self._waiting[fd]
+            c.waiting = None
+            if fd not in self._clients:
+                continue
+            c.outbuf += self._encode(rep, rid)
+            if b"\n" in c.inbuf:
+                self._pending.append(c)
+            if c.tail_error is not None and b"\n" not in c.inbuf:
+                c.outbuf += c.tail_error
+                c.tail_error = None
+            self._flush(c)
+
+    def _wake(self, _fut=None) -> None:
+        w = self._wake_w
+        if w is not None:
+            try:
+                w.send(b"r")
+            except OSError:
+                pass  # full (a wake-up is pending anyway) or closing
+
     def _handle_lines(self, c: _Client, limit: int) -> int:
         done = 0
         buf = c.inbuf
         start = 0
-        while done < limit:
+        while done < limit and c.waiting is None:
             nl = buf.find(b"\n", start)
             if nl < 0:
                 break
@@ -403,16 +451,30 @@ class ControlServer:
                 self.stats.bad_requests += 1
                 c.outbuf += _dumps({"ok": False, "error": "empty request line (expected one JSON object per line)"})
             else:
-                c.outbuf += self._reply(line)
+                rep = self._reply(line)
+                if isinstance(rep, tuple):  # deferred: the rest of this client's lines wait for it
+                    c.waiting = (rep[0], time.monotonic() + self.reply_timeout_s, rep[1])
+                    self._waiting[c.fd] = c
+                    rep[0].add_done_callback(self._wake)
+                else:
+                    c.outbuf += rep
             if len(c.outbuf) > self.max_reply_backlog_bytes:
                 break
         del buf[:start]
-        if c.tail_error is not None and b"\n" not in buf:
+        if c.tail_error is not None and b"\n" not in buf and c.waiting is None:
             c.outbuf += c.tail_error
             c.tail_error = None
         return done
 
-    def _reply(self, line: bytes) -> bytes:
+    @staticmethod
+    def _encode(rep: dict, rid: object) -> bytes:
+        if not isinstance(rep, dict):
+            rep = {"ok": False, "error": f"internal error: handler returned {type(rep).__name__}, not a dict"}
+        if rid is not None and "id" not in rep and isinstance(rid, (str, int)) and not isinstance(rid, bool):
+            rep = {**rep, "id": rid}
+        return _dumps(rep)
+
+    def _reply(self, line: bytes) -> "bytes | tuple[Future, object]":
         try:
             req = json.loads(line, parse_constant=_reject_constant)
         except (ValueError, RecursionError) as exc:
@@ -426,6 +488,8 @@ class ControlServer:
         rid = req.get("id")
         try:
             rep = self.handler(req)
+            if isinstance(rep, Future):
+                return rep, rid
             if not isinstance(rep, dict):
                 raise TypeError(f"handler returned {type(rep).__name__}, not a dict")
             if rid is not None and "id" not in rep and isinstance(rid, (str, int)):
@@ -477,6 +541,7 @@ class ControlServer:
     def _close(self, c: _Client) -> None:
         if self._clients.pop(c.fd, None) is None:
             return
+        self._waiting.pop(c.fd, None)
         if c.events:
             try:
                 self._sel.unregister(c.sock)

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import copy
 import os
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
 import queue
 import sys
 import threading
@@ -138,21 +140,25 @@ class Service:
                     pass
 
     # ------------------------------------------------------------------ requests
-    def _call_loop(self, fn) -> dict:
-        """Run fn(runner, now_s) in the loop thread between two ticks; wait for its answer."""
-        done = threading.Event()
-        box: dict = {}
-
-        def reply(result):
-            box["r"] = result
-            done.set()
+    def _submit(self, fn) -> "Future | dict":
+        """fn(runner, now_s) for the loop thread, between two ticks: the Future of its answer
+        (the control server waits for it without blocking), or the busy reply."""
+        reply: Future = Future()
         try:
-            self.requests.put_nowait((fn, reply))
+            self.requests.put_nowait((fn, reply.set_result))
         except queue.Full:
             return {"ok": False, "error": "busy: too many requests queued for the control loop"}
-        if not done.wait(self.sv.request_timeout_s):
+        return reply
+
+    def _call_loop(self, fn) -> dict:
+        """As ``_submit``, waiting for the answer (threads other than the server's)."""
+        reply = self._submit(fn)
+        if isinstance(reply, dict):
+            return reply
+        try:
+            return reply.result(self.sv.request_timeout_s)
+        except FutureTimeout:
             return {"ok": False, "error": f"the control loop did not answer within {self.sv.request_timeout_s:g} s"}
-        return box["r"]
 
     def status(self) -> dict:
         r, s = self.runner, self.runner.cycle.sample
@@ -161,9 +167,15 @@ class Service:
                 "force_n": None if s is None else s.force_n, "source": self.source.describe(),
                 "backend": self.backend, "log_file": str(self.sink.path) if self.sink.path else None,
                 "log_dropped_ticks": self.sink.dropped_ticks, "uptime_s": time.monotonic() - self.started_s,
-                "faults": dict(r.safety.counts)}
+                "faults": dict(r.safety.counts), **self._controller_status(r)}
 
-    def handle(self, req: dict) -> dict:
+    @staticmethod
+    def _controller_status(r) -> dict:
+        """The controller's output and integral (what a bumpless change must keep), 0 while disarmed."""
+        armed = r.safety.state is LoopState.ARMED
+        return {"voltage_cmd_v": r.pid.voltage_cmd_v if armed else 0.0, "i_term_v": r.pid.i_term_v if armed else 0.0}
+
+    def handle(self, req: dict) -> "dict | Future":
         try:
             cmd = validate_request(req, self.sv)
         except RequestError as exc:
@@ -172,17 +184,15 @@ class Service:
         if name == "status":
             return self.status()
         if name in ("estop", "disarm"):  # never queued, never refused: a flag the loop reads every tick
+            reply: Future = Future()
             r = self.runner
-            done = (r.request_estop if name == "estop" else r.request_disarm)(self.sv.request_timeout_s)
-            if not done:
-                return {"ok": False, "error": f"{name} flagged, but the control loop did not confirm it within "
-                                              f"{self.sv.request_timeout_s:g} s (the driver's command timeout "
-                                              "turns the output off)"}
-            return {"ok": True, "state": r.safety.state.value}
+            (r.request_estop if name == "estop" else r.request_disarm)(
+                lambda state: reply.set_result({"ok": True, "state": state}))
+            return reply
         if name == "log_rotate":
             self._rotate_now.set()
             return {"ok": True, "message": "rotation requested"}
-        return self._call_loop(lambda runner, now_s: self._apply(cmd, runner, now_s))
+        return self._submit(lambda runner, now_s: self._apply(cmd, runner, now_s))
 
     def _apply(self, cmd, runner, now_s) -> dict:
         """In the loop thread: the state changes a request asks for."""
@@ -259,7 +269,7 @@ class Service:
             # the socket first: a second instance or a bad socket path leaves no log file behind
             server = ControlServer(sv.socket, self.handle, mode=sv.socket_mode_bits, group=sv.socket_group,
                                    max_clients=sv.max_clients, client_timeout_s=sv.client_timeout_s,
-                                   max_requests_per_s=sv.max_requests_per_s)
+                                   max_requests_per_s=sv.max_requests_per_s, reply_timeout_s=sv.request_timeout_s)
             server.start()
             try:
                 self.log_dir.mkdir(parents=True, exist_ok=True)
