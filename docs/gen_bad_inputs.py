@@ -62,6 +62,7 @@ CASES = [
     Case("config file not a mapping", ["ewbd", "design", "--config", "list.yaml"], {"list.yaml": "- 1\n- 2\n"}),
     Case("missing config file", ["ewbd", "run", "--config", "missing.yaml", "--duration", "1"]),
     Case("config path is a directory", ["ewbd", "design", "--config", "."]),
+    Case("config file not text", ["ewbd", "design", "--config", "bin.yaml"], {"bin.yaml": b"\xff\xfe\x00plant"}),
     # rate and run length
     Case("rate too low for the command watchdog", ["ewbd", "run", "--rate", "1", "--duration", "1"]),
     Case("rate too high", ["ewbd", "run", "--rate", "30000", "--duration", "1"]),
@@ -90,6 +91,8 @@ CASES = [
     # log files
     Case("log directory missing", ["ewbd", "run", "--fast", "--duration", "1", "--log", "no/dir/x.mcap"]),
     Case("log path is a directory", ["ewbd", "run", "--fast", "--duration", "1", "--log", "."]),
+    Case("log directory cannot be made", ["ewbd", "run", "--fast", "--duration", "1", "--set",
+                                          "logging.directory=/proc/ewbd-runs"]),
     Case("existing log without --overwrite", ["ewbd", "run", "--fast", "--duration", "1", "--log", "old.mcap"],
          {"old.mcap": b"an earlier run\n" * 100}),
     # report
