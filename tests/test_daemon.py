@@ -222,8 +222,14 @@ def test_signal_during_real_time_run_leaves_a_complete_file(tmp_path, sig):
     assert not data.truncated  # summary and footer written
     n = len(data["/ewb/telemetry"])
     assert n == summary["logger"]["ticks_logged"] and n > 100
-    # the last tick logged commanded the safe state? the loop ends with 0 V on the driver
     assert summary["loop"]["final_state"] in ("armed", "disarmed")
+    # the log itself shows the safe state was commanded: its last command is 0 V, output off,
+    # after the event that says why
+    ctl = data["/ewb/control"]
+    assert ctl["voltage_cmd_v"][-1] == 0.0 and not ctl["output_enabled"][-1] and ctl["loop_state"][-1] == 0
+    if summary["loop"]["final_state"] == "armed":  # (arming waits for an on-time loop: late on a busy host)
+        assert ctl["output_enabled"][-2]  # the tick before it was still driving the motor
+        assert any(e.name == "state" and f"stopped by {sig.name}" in e.message for e in data.events)
 
 
 @pytest.mark.parametrize("args, fragment", [
