@@ -226,7 +226,12 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
     if opts.log_path is not None:
         check_log_path(opts.log_path, overwrite=opts.overwrite)
     warnings = list(config.plant.warnings())
-    driver = open_backend(config, opts.backend, opts.channel, opts.fast)
+    early = EarlySignals().install()  # a stop while the backend opens must still finalize the log
+    try:
+        driver = open_backend(config, opts.backend, opts.channel, opts.fast)
+    except BaseException:
+        early.restore()
+        raise
     sink = NullSink()
     try:
         pid = PID(config.controller, config.dt_s)
@@ -244,10 +249,11 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         notify.start()
         try:
             rep = run_threaded(runner, config, opts.fast, warnings,
-                               on_signal=lambda s: notify.notifier.stopping("stopping: safe state"))
+                               on_signal=lambda s: notify.notifier.stopping("stopping: safe state"), early=early)
         finally:
             notify.stop()
     finally:
+        early.restore()
         stats = safe_close(driver, sink)
     # the run's own speed: from the loop's start until the last tick is in the file
     rep.wall_s = time.perf_counter() - runner.wall0_s
@@ -267,7 +273,33 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
     return summary
 
 
-def run_threaded(runner: LoopRunner, config, fast: bool, warnings: list[str], on_signal=None) -> LoopReport:
+class EarlySignals:
+    """SIGINT/SIGTERM before the loop's own handlers are in (backend opening, log starting):
+    remembered and honoured as soon as the loop runs (it then stops at once, in the safe
+    state, with a complete log), instead of killing the process half-way."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.received: list[str] = []
+        self._old: dict = {}
+
+    def install(self) -> "EarlySignals":
+        for s in self.SIGNALS:
+            self._old[s] = signal.signal(s, self._note)
+        return self
+
+    def _note(self, signum, _frame) -> None:
+        self.received.append(signal.Signals(signum).name)
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old.clear()
+
+
+def run_threaded(runner: LoopRunner, config, fast: bool, warnings: list[str], on_signal=None,
+                 early: EarlySignals | None = None) -> LoopReport:
     """The loop in its own thread (real-time settings apply to it only); signals here in the main thread."""
     result: dict = {}
     rt = config.loop.realtime
@@ -299,6 +331,8 @@ def run_threaded(runner: LoopRunner, config, fast: bool, warnings: list[str], on
             on_signal(signum)
 
     old = {s: signal.signal(s, handle) for s in (signal.SIGINT, signal.SIGTERM)}
+    if early is not None and early.received:  # asked to stop before the loop could listen
+        handle(getattr(signal, early.received[0]), None)
     viewer = _StatusLine(runner.status, sys.stderr) if runner.status is not None else None
     if viewer:
         viewer.start()

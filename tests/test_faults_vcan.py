@@ -53,6 +53,9 @@ from tests.harness.fixtures import vcan_env  # noqa: F401  (fixture)
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 RATE = 200
+# the guest overruns tens of times a second under load: the rig's 100 on-time ticks before
+# arming may never come there (the check itself: tests/test_operator_safety.py)
+ARM_AFTER_TICKS = 20
 FORCE = 2000.0
 DURATION_S = 20.0             # --duration: a backstop only; the script stops the daemon (SIGTERM)
 INJECT_AFTER_ARMED_S = 1.0
@@ -115,7 +118,7 @@ def _script(tmp: Path, inject: str) -> str:
         now() {{ date +%s.%N; }}
         candump -L vcan0 > bus.log 2> candump.err & CD=$!
         {fw} --channel vcan0 --rate {RATE} --set can.command_timeout_s={CMD_TIMEOUT_S} 2> fw.err & FW=$!
-        {run} --backend vcan --rate {RATE} --profile step:{FORCE:g}@0.3 --duration {DURATION_S} --log run.mcap --json \\
+        {run} --backend vcan --rate {RATE} --set loop.arm_after_ticks={ARM_AFTER_TICKS} --profile step:{FORCE:g}@0.3 --duration {DURATION_S} --log run.mcap --json \\
             --set can.telemetry_timeout_s={TLM_TIMEOUT_S} --set can.heartbeat_wait_s=20 \\
             --set can.heartbeat_timeout_s={HB_TIMEOUT_S:g} > summary.json 2> daemon.err & D=$!
         ARMED=

@@ -380,3 +380,24 @@ def test_overrun_lines_are_summarized_once_per_second():
     counted = sum(int(ln.split("overrun: ")[1].split()[0]) if "overruns in the last" in ln else 1 for ln in over)
     assert counted == 281
     assert any("disarmed: requested" in ln for ln in lines)
+
+
+def test_a_stop_while_the_backend_opens_still_ends_cleanly(tmp_path):
+    """SIGTERM before the loop's handlers are in: remembered, the loop stops at once, the log
+    is complete (no traceback, no half-written file)."""
+    log = tmp_path / "early.mcap"
+    code = "import tests.slow_backend, sys; from ewbd.cli import main; sys.exit(main(sys.argv[1:]))"
+    env = dict(os.environ, EWBD_OPENED_FILE=str(tmp_path / "opened"), EWBD_SLOW_OPEN_S="2.0", PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-c", code, "run", "--backend", "slowsim", "--duration", "30",
+                             "--log", str(log), "--json"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)  # python is up, the backend is still opening
+    assert not (tmp_path / "opened").exists()
+    proc.send_signal(__import__("signal").SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["loop"]["stopped_by"] == "SIGTERM" and summary["loop"]["ticks"] <= 2, summary["loop"]
+    data = read_log(log)
+    assert not data.truncated
+    assert "Traceback" not in err

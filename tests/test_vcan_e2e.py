@@ -34,6 +34,9 @@ from tests.harness.fixtures import vcan_env  # noqa: F401  (fixture)
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 RATE = 200
+# the guest overruns tens of times a second under load: the rig's 100 on-time ticks before
+# arming may never come there (the check itself: tests/test_operator_safety.py)
+ARM_AFTER_TICKS = 20
 FORCE = 2000.0
 # The brief's 0.05 s is too tight for the UML guest: one CPU shared by the daemon, its
 # MCAP writer process, the firmware simulator and candump; stalls of 75-90 ms were
@@ -88,7 +91,7 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
         cd {shlex.quote(str(tmp_path))}
         candump -L vcan0 > bus.log 2> candump.err & CD=$!
         {fw} --channel vcan0 --rate {RATE} --set can.command_timeout_s=0.25 2> fw.err & FW=$!
-        {run} --backend vcan --rate {RATE} --profile step:{FORCE:g}@0.3 --duration 3 --log run.mcap --json \\
+        {run} --backend vcan --rate {RATE} --set loop.arm_after_ticks={ARM_AFTER_TICKS} --profile step:{FORCE:g}@0.3 --duration 3 --log run.mcap --json \\
             --set can.telemetry_timeout_s={TLM_TIMEOUT_S} --set can.heartbeat_wait_s=20 --set can.heartbeat_timeout_s={TLM_TIMEOUT_S * 2:g} > summary.json 2> daemon.err
         RC=$?
         kill -TERM $FW; wait $FW; FWRC=$?
@@ -141,8 +144,10 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
     assert matched >= 0.95 * len(distinct), (matched, len(distinct))
     # commands, matched by alive counter: one PC_DriverCmd per tick, in order; tick k's
     # command carries /ewb/control.command_alive_counter[k] and its voltage_cmd_v
-    u_log = ctl["voltage_cmd_v"]
-    c_log = ctl["command_alive_counter"]
+    # (the last /ewb/control message is the exit's safe-state record: 0 V, then the output off,
+    # two frames on the bus; checked with the tail below)
+    u_log = ctl["voltage_cmd_v"][:-1]
+    c_log = ctl["command_alive_counter"][:-1]
     c_bus = np.array([s["Cmd_Counter"] for _, s in cmd])
     u_bus = np.array([s["Cmd_Voltage"] for _, s in cmd])
     # the daemon's first commands (before the first logged tick) shift the sequence: find the
@@ -155,6 +160,8 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
     assert np.max(np.abs(u_log)) > 1.0  # the step really was driven
     tail = cmd[best + len(u_log):]
     assert tail and all(s["Cmd_OutputEnable"] == 0 and s["Cmd_Voltage"] == 0 for _, s in tail[-2:])
+    assert ctl["voltage_cmd_v"][-1] == 0 and not ctl["output_enabled"][-1]
+    assert int(ctl["command_alive_counter"][-1]) in [s["Cmd_Counter"] for _, s in tail]
     # ---- the loop reached the step within 2 % (checked last: the protocol checks above
     # hold however slow the guest is; control quality needs the loop to keep its rate)
     late = f[t > 2.7]

@@ -21,7 +21,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from ewbd.controller import PID
-from ewbd.daemon import make_runner, new_logger, open_backend, run_threaded, safe_close
+from ewbd.daemon import EarlySignals, make_runner, new_logger, open_backend, run_threaded, safe_close
 from ewbd.errors import LogPathError
 from ewbd.loop.runner import INFO, WARNING, LogSink
 from ewbd.loop.setpoint import SetpointSource
@@ -264,6 +264,7 @@ class Service:
         server = None
         notify = LoopNotifier(self.notifier, self.runner, self.config.loop.status_interval_s, self._describe)
         supervisor = threading.Thread(target=self._supervise, name="ewbd-supervisor", daemon=True)
+        early = EarlySignals().install()  # a stop during start-up: honoured once the loop runs
         try:
             sv = self.sv
             # the socket first: a second instance or a bad socket path leaves no log file behind
@@ -283,8 +284,9 @@ class Service:
             # a busy server thread must not keep the loop off the GIL for the default 5 ms
             sys.setswitchinterval(2e-4)
             rep = run_threaded(self.runner, self.config, False, [],
-                               on_signal=lambda s: self.notifier.stopping("stopping: safe state"))
+                               on_signal=lambda s: self.notifier.stopping("stopping: safe state"), early=early)
         finally:
+            early.restore()
             notify.stop()
             self._done.set()
             if server is not None:
