@@ -33,8 +33,9 @@ Method choices, and why:
 - Zero steady-state error: the integral makes it structural for a stable loop; the
   finite horizon is checked by |sse| (metrics: mean over the last 10 % of the hold)
   within ``max_steady_state_error_pct`` of the step.
-- The result is rounded to 4 significant digits before its final evaluation, so the table
-  describes exactly the values printed (and ``--set`` on ``ewbd run`` reproduces them).
+- The result is rounded to 4 significant digits (more if 4 step over a constraint it rides)
+  before its final evaluation, so the table describes exactly the values printed (and
+  ``--set`` on ``ewbd run`` reproduces them).
 """
 from __future__ import annotations
 
@@ -56,6 +57,7 @@ from ewbd.errors import ConfigError, TuningInfeasible
 
 PENALTY = 1.0e3
 SIGNIFICANT_DIGITS = 4
+ROUNDING_DIGITS = (4, 5, 6, 8, 17)  # 17: the float itself
 LOG_KEYS = ("kp", "ki", "kd", "tf")
 # categorical keys: searched as integers (DE's integrality), index into the choices
 CHOICES = {"derivative_on": ("measurement", "error"), "anti_windup": ("none", "clamping", "back_calculation")}
@@ -115,8 +117,8 @@ def controller_params(base: ControllerParams, values: dict[str, float | str]) ->
     return ControllerParams.model_validate(data)
 
 
-def rounded(values: dict[str, float | str]) -> dict[str, float | str]:
-    return {k: v if isinstance(v, str) else float(f"{v:.{SIGNIFICANT_DIGITS}g}") for k, v in values.items()}
+def rounded(values: dict[str, float | str], digits: int = SIGNIFICANT_DIGITS) -> dict[str, float | str]:
+    return {k: v if isinstance(v, str) else float(f"{v:.{digits}g}") for k, v in values.items()}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -141,7 +143,10 @@ class Evaluator:
         self.configs = [scenario_config(config, s.geometry, s.mu) for s in scenarios]
         self.plants = [SampledPlant(c.plant, c.dt_s) for c in self.configs]
 
-    def evaluate(self, si: int, params: ControllerParams) -> np.ndarray:
+    def evaluate(self, si: int, params: ControllerParams, gate: bool = False) -> np.ndarray:
+        """The metric vector. ``gate``: skip the simulation when the margins already fail (the search's
+        shortcut: such a candidate is infeasible whatever its step response; its time-domain entries
+        stay NaN, which the violation function counts as missed)."""
         from ewbd.engine import simulate
         from ewbd.metrics import metrics_of_result
         cfg = self.configs[si].model_copy(update={"controller": params})
@@ -159,6 +164,12 @@ class Evaluator:
         out[_M["phase_margin_deg"]] = mg.phase_margin_deg
         out[_M["delay_margin_s"]] = mg.delay_margin_s
         out[_M["gain_crossover_radps"]] = np.nan if mg.gain_crossover_radps is None else mg.gain_crossover_radps
+        if gate and (mg.gain_margin_db < self.tuning.min_gain_margin_db
+                     or mg.phase_margin_deg < self.tuning.min_phase_margin_deg):
+            for name in ("overshoot_pct", "rise_time_s", "settling_time_s", "sse_pct", "peak_voltage_v",
+                         "time_at_limit_s", "peak_current_a", "itae", "iae"):
+                out[_M[name]] = np.nan
+            return out
         with np.errstate(all="ignore"):
             res = simulate(cfg, self.profile)
             steps = [s for s in metrics_of_result(res) if s.direction == "apply"]
@@ -189,10 +200,10 @@ def _init_worker(config: EwbdConfig, scenarios: list[Scenario]) -> None:
     _EVALUATOR = Evaluator(config, scenarios)
 
 
-def _evaluate_chunk(si: int, structure: str, xs: np.ndarray) -> np.ndarray:
+def _evaluate_chunk(si: int, structure: str, xs: np.ndarray, gate: bool) -> np.ndarray:
     ev = _EVALUATOR
     base = ev.config.controller
-    return np.array([ev.evaluate(si, controller_params(base, decode(x, structure))) for x in xs])
+    return np.array([ev.evaluate(si, controller_params(base, decode(x, structure)), gate) for x in xs])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -252,7 +263,8 @@ class _Pool:
     def __init__(self, config: EwbdConfig, scenarios: list[Scenario], workers: int):
         self.n = len(scenarios)
         self.workers = workers
-        self.evaluations = 0
+        self.evaluations = 0   # candidate x scenario
+        self.simulations = 0   # of those, simulated (the rest failed stability or margins first)
         if workers > 1:
             self.ex = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
                                           initargs=(config, scenarios))
@@ -260,22 +272,24 @@ class _Pool:
             self.ex = None
             _init_worker(config, scenarios)
 
-    def metrics(self, structure: str, xs: np.ndarray) -> np.ndarray:
+    def metrics(self, structure: str, xs: np.ndarray, gate: bool = True) -> np.ndarray:
         """(candidates, scenarios, metrics) for the candidates in rows of xs."""
         xs = np.atleast_2d(xs)
         self.evaluations += len(xs) * self.n
         out = np.empty((len(xs), self.n, len(METRICS)))
         if self.ex is None:
             for si in range(self.n):
-                out[:, si] = _evaluate_chunk(si, structure, xs)
+                out[:, si] = _evaluate_chunk(si, structure, xs, gate)
+            self.simulations += int(np.sum(np.isfinite(out[..., _M["overshoot_pct"]])))
             return out
         # split each scenario's batch so that every worker has work even with fewer scenarios than workers
         parts = max(1, min(len(xs), math.ceil(2 * self.workers / self.n)))
         chunks = np.array_split(np.arange(len(xs)), parts)
-        futs = [(si, idx, self.ex.submit(_evaluate_chunk, si, structure, xs[idx]))
+        futs = [(si, idx, self.ex.submit(_evaluate_chunk, si, structure, xs[idx], gate))
                 for si in range(self.n) for idx in chunks if len(idx)]
         for si, idx, f in futs:
             out[idx, si] = f.result()
+        self.simulations += int(np.sum(np.isfinite(out[..., _M["overshoot_pct"]])))
         return out
 
     def close(self) -> None:
@@ -296,10 +310,16 @@ def scenarios_of(config: EwbdConfig, mus: list[float] | None, geometries: list[s
     if not mus:
         raise ConfigError("tune: the friction set is empty (give at least one --mu, or tuning.mu)")
     geos = list(geometries or tun.geometries or [config.plant.geometry])
+    from ewbd.errors import SelfLockingError
+    from ewbd.robustness import scenario_config
     out = []
     for g in geos:
         for mu in mus:
             s = Scenario(g, float(mu))
+            try:  # a self-locking mu is refused by the one schema, before any process starts
+                scenario_config(config, s.geometry, s.mu)
+            except SelfLockingError as exc:
+                raise SelfLockingError(f"tune: mu {mu:g}: {exc}") from None
             if s not in out:
                 out.append(s)
     return out
@@ -313,8 +333,6 @@ def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = 
     tun = config.tuning
     objective = objective or tun.objective
     structure = structure or tun.structure
-    for s in scenarios:  # a self-locking mu (or bad geometry) is refused here, before any process starts
-        scenario_config(config, s.geometry, s.mu)
     workers = tun.workers or os.cpu_count() or 1
     bounds = search_bounds(tun, structure)
     lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
@@ -362,10 +380,14 @@ def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = 
                 bar.update(1)
             if loc.fun < f1(start):
                 x_best = full(loc.x)
-        values = rounded(decode(x_best, structure))
-        tuned = controller_params(config.controller, values)
-        tuned_m = pool.metrics(structure, encode(tuned, structure)[None])[0]
-        evaluations = pool.evaluations
+        # round for the config file; the optimum sits on a constraint boundary, so if 4 digits step
+        # over it, keep more (the values printed are always the values evaluated)
+        for digits in ROUNDING_DIGITS:
+            tuned = controller_params(config.controller, rounded(decode(x_best, structure), digits))
+            tuned_m = pool.metrics(structure, encode(tuned, structure)[None], gate=False)[0]
+            if sum(violations(tuned_m, tun).values()) == 0.0:
+                break
+        evaluations, simulations = pool.evaluations, pool.simulations
     finally:
         if bar is not None:
             bar.close()
@@ -389,7 +411,7 @@ def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = 
         + [_row(s, "configured", base_m[i]) for i, s in enumerate(scenarios)],
         "worst": {"tuned": _worst(tuned_m), "configured": _worst(base_m)},
         "rate_hz": config.loop.rate_hz, "step_force_n": tun.step_force_n,
-        "evaluations": evaluations, "workers": workers, "elapsed_s": elapsed,
+        "evaluations": evaluations, "simulations": simulations, "workers": workers, "elapsed_s": elapsed,
     }
 
 
@@ -482,8 +504,8 @@ def format_result(result: dict) -> str:
     lines.append(f"objective {result['objective']} (worst case): tuned {ov['tuned']:.5g}, configured "
                  f"{ov['configured']:.5g}; constraints met: tuned {'yes' if result['feasible']['tuned'] else 'NO'}, "
                  f"configured {'yes' if result['feasible']['configured'] else 'no'}")
-    lines.append(f"{result['evaluations']} simulations in {result['elapsed_s']:.1f} s on {result['workers']} "
-                 f"process(es)")
+    lines.append(f"{result['evaluations']} evaluations ({result['simulations']} simulated, the rest failed "
+                 f"stability or margins first) in {result['elapsed_s']:.1f} s on {result['workers']} process(es)")
     lines.append("apply: " + " ".join(f"--set {s}" for s in result["set"]))
     return "\n".join(lines)
 

@@ -24,6 +24,9 @@ from ewbd.controller import PID
 from ewbd.robustness import SampledPlant, margins_from_response, stability_boundaries, scenario_config
 from sim_backend.model import continuous_model
 
+# python-control says when it falls back from its polynomial method to a frequency grid: expected here
+pytestmark = pytest.mark.filterwarnings("ignore:stability_margins:UserWarning")
+
 # the reference gains, and a fast 2-DOF set of the kind `ewbd tune` finds (the feedback part is what matters)
 CONTROLLERS = {
     "reference": [],
