@@ -33,3 +33,15 @@ def vcan_env() -> VcanEnvironment:
         yield env
     finally:
         env.close()
+
+
+@pytest.fixture(scope="session")
+def systemd_guest():
+    """A :class:`tests.harness.systemd.SystemdGuest` (kernel fetched, venv built): skipped with
+    the reason when the host cannot have one, a failure instead with CI=true."""
+    from tests.harness.systemd import find_systemd_guest
+    guest, reason = find_systemd_guest()
+    if guest is None:
+        unavailable(f"systemd guest: {reason}")
+    print(f"\n[systemd] harness ready in {guest.setup_s:.2f} s (venv {guest.venv})")
+    return guest

@@ -1,0 +1,20 @@
+# The systemd harness's edit of /etc/ewbd/ewbd.yaml (README "Installing on a bench PC", step 3):
+# merged over docs/ewbd.example.yaml by install.sh inside the guest. Only what the User-Mode-Linux
+# guest needs: it has ONE CPU and every system call costs 30-75 us, so two Python processes on a
+# vcan hold ~200 Hz, and it stalls now and then for tens to hundreds of ms. The rate as in
+# tests/test_vcan_e2e.py and tests/test_faults_vcan.py, the CAN timeouts above theirs (below).
+# Never the rig's settings.
+loop:
+  rate_hz: 200.0
+  arm_after_ticks: 20            # the rig's 100 ticks at 1 kHz are 0.1 s; 20 ticks are 0.1 s at 200 Hz. The guest
+                                 # overruns ~8 % of its ticks (bursty): 100 in a row took up to ~30 s of retries
+  realtime:
+    cpu_affinity: [0]            # the guest's only CPU (the example's [1] does not exist there)
+can:
+  # rig: 0.005 / 0.1 / 0.02 (the board's command watchdog). The vcan tests use 0.25 / 0.5 / 0.25;
+  # under systemd the guest also runs journald, udev and networkd beside the two Python processes,
+  # and a 262 ms telemetry gap was measured there while armed: twice that here
+  telemetry_timeout_s: 0.5
+  heartbeat_timeout_s: 1.0
+  heartbeat_wait_s: 20.0         # python starts slowly in the guest: the firmware-sim's first heartbeat
+  command_timeout_s: 0.5         # the firmware-sim's command watchdog
