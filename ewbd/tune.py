@@ -351,13 +351,17 @@ def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = 
             best.update(f=float(f[j]), x=np.array(xs[j]))
         return f
 
+    def _generation_done(*_args, **_kwargs) -> None:
+        if bar is not None:
+            bar.update(1)  # (its return value must not reach DE: a true callback result stops the search)
+
     try:
         popsize = max(1, math.ceil(tun.population / len(bounds)))
         integral = np.array([k in CHOICES for k in STRUCTURES[structure]])
         de = differential_evolution(
             lambda X: batch(X.T), bounds, vectorized=True, updating="deferred", popsize=popsize,
             maxiter=tun.generations, seed=tun.seed, polish=False, x0=x0, tol=0.0, atol=0.0, mutation=(0.5, 1.0),
-            recombination=0.7, integrality=integral, callback=(lambda *a, **k: bar.update(1) if bar is not None else None))
+            recombination=0.7, integrality=integral, callback=_generation_done)
         x_best = de.x if de.fun <= best["f"] else best["x"]
         if tun.local_evaluations:
             if bar is not None:
@@ -386,6 +390,8 @@ def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = 
             tuned = controller_params(config.controller, rounded(decode(x_best, structure), digits))
             tuned_m = pool.metrics(structure, encode(tuned, structure)[None], gate=False)[0]
             if sum(violations(tuned_m, tun).values()) == 0.0:
+                break
+            if digits == ROUNDING_DIGITS[0] and best["f"] >= PENALTY:  # infeasible anyway: report 4 digits
                 break
         evaluations, simulations = pool.evaluations, pool.simulations
     finally:

@@ -180,3 +180,16 @@ def test_bad_input_is_one_line_and_exit_2(args, needle):
     assert r.stdout == ""
     if needle == "cannot be met":
         assert "best found (kp=" in lines[0] and "rise" in lines[0]
+
+
+def test_progress_bar_does_not_change_the_search(capsys):
+    """With the bar on (a terminal), the result is the one without it (the bar's update() returns
+    True when it redraws; that must never reach differential evolution as 'stop')."""
+    from ewbd.tune import scenarios_of, tune
+    config, _ = load_config(overrides=["tuning.generations=6", "tuning.population=12", "tuning.local_evaluations=0",
+                                       "tuning.structure=pid"])
+    scenarios = scenarios_of(config, [0.35], None)
+    quiet = tune(config, scenarios, progress=False)
+    shown = tune(config, scenarios, progress=True)
+    assert "ewbd tune" in capsys.readouterr().err
+    assert shown["gains"] == quiet["gains"] and shown["evaluations"] == quiet["evaluations"]
