@@ -89,7 +89,7 @@ def bench(rate_hz: float, seconds: float, flood_per_s: float) -> dict:
     for case in ("idle", "telemetry", "flood"):
         times = []
         acc = 0.0
-        u0 = drv.unknown_frames
+        u0 = drv.link.unknown_frames
         for k in range(n_ticks):
             if case != "idle":
                 if case == "flood":
@@ -104,8 +104,8 @@ def bench(rate_hz: float, seconds: float, flood_per_s: float) -> dict:
             drv.read(time.monotonic())
             times.append((time.perf_counter() - t0) * 1e6)
         out[case] = {"median_us": statistics.median(times), "p99_us": _pct(times, 99),
-                     "unknown_per_tick": (drv.unknown_frames - u0) / n_ticks}
-    assert drv.crc_errors == drv.counter_repeats == drv.counter_jumps == 0
+                     "unknown_per_tick": (drv.link.unknown_frames - u0) / n_ticks}
+    assert drv.link.crc_errors == drv.link.counter_repeats == drv.link.counter_jumps == 0
     extra = out["flood"]["median_us"] - out["telemetry"]["median_us"]
     out["flood_extra_us_per_unknown_frame"] = extra / max(out["flood"]["unknown_per_tick"], 1e-9)
     drv.close()

@@ -100,8 +100,8 @@ def _clear(rig, name):
         rig.firmware_alive = True
     if rig.firmware.hw_estop_active:
         rig.firmware.hardware_estop(False)
-    if rig.runner.driver._net_down:
-        rig.runner.driver._net_down = False
+    if rig.runner.driver.sender.net_down:
+        rig.runner.driver.sender.net_down = False
     if name == "CAN interface down":
         # the run ended at once; in reality the interface stays down a while and the firmware
         # keeps running without commands: OUTAGE_S of firmware periods before it comes back
@@ -137,7 +137,7 @@ def measure(name, hook_or_setup, threshold_s, kind, *, inj=K_INJ, sink=None, exp
         if not expect_fault:
             row.update(fault_ticks=None, safe_ticks=None, fw_latched="-",
                        recovery=f"no fault (final state {rep.final_state}; unknown frames counted "
-                                f"{rig.driver.unknown_frames})", ok=rep.final_state == "armed" and not ev)
+                                f"{rig.driver.link.unknown_frames})", ok=rep.final_state == "armed" and not ev)
             return row
         k_fault = round(ev[0][0] / dt) if ev else None
         k_safe = rig.safe_state_tick(inj)

@@ -206,6 +206,80 @@ def _bad(message: str) -> EwbdError:
     return ConfigError(message)
 
 
+def run_firmware(config, channel: str, rate_hz: float, duration_s: float | None,
+                 interface: str = "socketcan", **sim_kwargs) -> int:
+    """`ewbd firmware-sim`: the simulated driver board (sim_backend.firmware_sim) on ``channel``
+    at its own fixed rate until SIGTERM/SIGINT or ``duration_s``; output off on the way out."""
+    import signal
+
+    from ewbd.errors import InterfaceError
+    from ewbd.loop.clock import Deadlines, MonotonicClock
+    from firmware_protocol import DRIVER_NODE
+    from firmware_protocol.bus import BusUnavailable, open_bus
+    from sim_backend.firmware_sim import FirmwareSim
+    try:
+        bus, _ = open_bus(DRIVER_NODE, channel, config.can.bitrate, interface)
+    except BusUnavailable as exc:
+        raise InterfaceError(str(exc)) from None
+    stop = []
+
+    def on_signal(signum, _frame):
+        stop.append(signum)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        sim = FirmwareSim(config, bus, rate_hz, **sim_kwargs)
+        clock = MonotonicClock()
+        start = clock.now()
+        dl = Deadlines(start, sim.dt_s)
+        end = None if duration_s is None else start + duration_s
+        print(f"ewbd firmware-sim: {channel} ({interface}), {sim.rate_hz:g} Hz, protocol v{sim.protocol_version}, "
+              f"command timeout {sim.command_timeout_s:g} s", file=sys.stderr, flush=True)
+        missed = 0
+        while not stop:
+            clock.sleep_until(dl.deadline_s)
+            now = clock.now()
+            if end is not None and now >= end:
+                break
+            sim.step(now, 1 + missed)
+            missed = dl.advance(clock.now())
+        sim.output_off()
+        c = sim.counters()
+        print("ewbd firmware-sim: stopped (" + ", ".join(f"{k} {v}" for k, v in c.items())
+              + f", overruns {dl.overruns}, skipped {dl.skipped}, faults 0x{sim.faults:x})",
+              file=sys.stderr, flush=True)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        bus.shutdown()
+    return 0
+
+
+def cmd_firmware_sim(args) -> int:
+    if args.rate is not None and not args.rate > 0:
+        raise _bad(f"--rate {args.rate:g}: must be > 0 Hz")
+    if args.duration is not None and args.duration < 0:
+        raise _bad(f"--duration {args.duration:g}: must be >= 0 s")
+    config, _ = _load(args, [f"loop.rate_hz={args.rate!r}"] if args.rate is not None else [])
+    channel = args.channel or config.can.channel or "vcan0"
+    return run_firmware(config, channel, config.loop.rate_hz, args.duration, args.interface)
+
+
+def add_firmware_sim_parser(subparsers) -> None:
+    """``ewbd firmware-sim``: the other node on the bus (the driver board, simulated)."""
+    p = subparsers.add_parser("firmware-sim", help="simulated driver firmware on a CAN interface (for vcan tests)",
+                              description="A simulated EWB driver board on a CAN interface: the model plant "
+                                          "behind the driver's protocol (telemetry, heartbeat, command watchdog, "
+                                          "E2E checks, E-stop); see sim_backend/firmware_sim.py.")
+    p.add_argument("--channel", metavar="IF", help="CAN interface (default: can.channel, else vcan0)")
+    p.add_argument("--rate", type=float, metavar="HZ", help="firmware period rate (default: loop.rate_hz)")
+    _config_args(p)
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGTERM)")
+    p.add_argument("--interface", default="socketcan", choices=("socketcan", "virtual"),
+                   help="python-can interface (default socketcan)")
+    p.set_defaults(func=cmd_firmware_sim)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="ewbd", description="Electronic wedge brake rig controller daemon")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -254,8 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_protocol)
 
-    from ewbd import firmware_sim
-    firmware_sim.add_parser(sub)
+    add_firmware_sim_parser(sub)
 
     p = sub.add_parser("simulate", help="closed loop on the model, simulated clock, no I/O: step metrics")
     _config_args(p)

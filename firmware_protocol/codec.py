@@ -244,6 +244,13 @@ class Protocol:
         """An IntEnum built from the signal's VAL_ table."""
         return _make_enum(self, message_name, signal)
 
+    def enum_named(self, name: str, message_name: str, signal: str) -> type[enum.IntEnum]:
+        """As ``enum``, under the given class name."""
+        ch = self.choices(message_name, signal)
+        if not ch:
+            raise ValueError(f"{message_name}.{signal} has no value table")
+        return enum.IntEnum(name, sorted(ch.items(), key=lambda kv: kv[1]))  # type: ignore[return-value]
+
     def fault_signals(self, message_name: str = "DRV_Status") -> list[str]:
         """The fault bit signals (``*_Flt_*``), in bit order (fault bit 0 first)."""
         msg = self.spec(message_name).message

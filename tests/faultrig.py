@@ -17,7 +17,7 @@ import can
 from ewbd.config import load_config
 from ewbd.controller import PID
 from ewbd.drivers.socketcan import SocketCanDriver
-from ewbd.firmware_sim import FirmwareSim
+from sim_backend.firmware_sim import FirmwareSim
 from ewbd.loop.clock import SimulatedClock
 from ewbd.loop.cycle import ControlCycle
 from ewbd.loop.runner import ERROR, LoopRunner, NullSink

@@ -181,7 +181,7 @@ def test_flood_of_unknown_ids_is_counted_and_control_continues():
     rep = rig.run(N_TICKS)
     try:
         assert rep.final_state == "armed" and rep.fault_counts == {}
-        assert rig.driver.unknown_frames >= 7 * (N_TICKS - 1)
+        assert rig.driver.link.unknown_frames >= 7 * (N_TICKS - 1)
         force = rig.driver._sample.force_n
         assert abs(force - 2000.0) < 0.1 * 2000.0
     finally:

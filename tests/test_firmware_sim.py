@@ -1,4 +1,4 @@
-"""The simulated driver firmware (ewbd.firmware_sim), stepped by hand on python-can's
+"""The simulated driver firmware (sim_backend.firmware_sim), stepped by hand on python-can's
 ``virtual`` bus: a "PC" bus crafts frames with the codec (or breaks them)."""
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ import pytest
 from ewbd.config import load_config
 from ewbd.drivers.base import DriverState
 from ewbd.errors import ConfigError, InterfaceError
-from ewbd.firmware_sim import FirmwareSim, add_parser, cmd_firmware_sim, run_firmware
+from ewbd.cli import add_firmware_sim_parser as add_parser, cmd_firmware_sim, run_firmware
+from sim_backend.firmware_sim import FirmwareSim
 from firmware_protocol import get_protocol
 from sim_backend.plant import Plant
 from sim_backend.sensors import Sensors
@@ -360,7 +361,7 @@ def test_run_for_a_duration_on_a_virtual_bus():
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_stops_with_output_off_and_exit_0(sig):
-    proc = subprocess.Popen([sys.executable, "-m", "ewbd.firmware_sim", "--interface", "virtual",
+    proc = subprocess.Popen([sys.executable, "-m", "ewbd", "firmware-sim", "--interface", "virtual",
                              "--channel", "x", "--rate", "200"], cwd=ROOT, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
     deadline = time.monotonic() + 20

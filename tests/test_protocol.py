@@ -503,3 +503,11 @@ def test_c_protocol_header_matches_dbc():
     h = (C_DIR / "ewb.h").read_text()
     for spec in PROTO.frames.values():
         assert f"(0x{spec.frame_id:02x}u)" in h
+
+
+def test_driver_state_is_the_dbc_value_table():
+    from firmware_protocol import DriverState
+    proto = get_protocol()
+    table = proto.choices("DRV_Telemetry", "Tlm_DriverState")
+    assert table == proto.choices("DRV_Status", "Sts_DriverState")  # one state machine, one table
+    assert {s.name: s.value for s in DriverState} == table == {"DISARMED": 0, "ARMED": 1, "FAULT": 2}

@@ -24,7 +24,7 @@ from ewbd.drivers.socketcan import (BUS_ERROR_ACTIVE, BUS_ERROR_PASSIVE, BUS_ERR
                                     FAULT_PENDING, NoHeartbeatError, ProtocolVersionError, SocketCanDriver,
                                     VcanDriver, check_interface)
 from ewbd.errors import InterfaceError
-from ewbd.firmware_sim import FirmwareSim
+from sim_backend.firmware_sim import FirmwareSim
 from ewbd.loop.cycle import ControlCycle
 from ewbd.profiles import step
 from firmware_protocol import get_protocol
@@ -176,7 +176,7 @@ def test_open_waits_for_the_heartbeat(chan):
     took = time.monotonic() - t0
     th.join()
     assert 0.1 < took < 0.9
-    assert drv.firmware_version == P.version and drv.status_frames == 1
+    assert drv.firmware_version == P.version and drv.link.status_frames == 1
     assert drv.heartbeat_age_s(time.monotonic()) < 0.5
     drv.close()
     fake.close()
@@ -228,7 +228,7 @@ def test_commands_carry_enable_counter_and_crc(link):
     drv.command_voltage(99.0)
     drv.command_voltage(-99.0)
     nan_f, hi_f, lo_f = fake.recv_all()
-    assert nan_f.signals["Cmd_Voltage"] == 0 and drv.invalid_commands == 1
+    assert nan_f.signals["Cmd_Voltage"] == 0 and drv.link.invalid_commands == 1
     assert (lo_f.signals["Cmd_Voltage"], hi_f.signals["Cmd_Voltage"]) == P.signal_range("PC_DriverCmd", "Cmd_Voltage")
     drv.disable()                      # sends a disabled 0 V command at once
     (f,) = fake.recv_all()
@@ -236,7 +236,7 @@ def test_commands_carry_enable_counter_and_crc(link):
     drv.command_voltage(5.0)
     (f,) = fake.recv_all()
     assert f.signals["Cmd_OutputEnable"] == 0 and f.signals["Cmd_Voltage"] == 0
-    assert drv.tx_errors == 0
+    assert drv.sender.tx_errors == 0
 
 
 def test_estop_reset_and_close(link):
@@ -282,7 +282,7 @@ def test_read_drains_everything_and_keeps_the_newest(link):
     for k in range(50):
         fake.telemetry(force=float(k))
     s = drv.read(time.monotonic())
-    assert drv.telemetry_frames == 50 and s.force_n == 49.0
+    assert drv.link.telemetry_frames == 50 and s.force_n == 49.0
     assert drv.read(time.monotonic()) is s  # nothing new: the same (ageing) sample
 
 
@@ -319,13 +319,13 @@ def test_bad_crc_and_length_rejected(link):
     fake.telemetry(force=200.0, corrupt=True)
     fake.bus.send(can.Message(arbitration_id=P.frame_id("DRV_Telemetry"), data=b"\x00" * 7, is_extended_id=False))
     s = drv.read(time.monotonic())
-    assert drv.crc_errors == 1 and drv.length_errors == 1 and s.force_n == 100.0
+    assert drv.link.crc_errors == 1 and drv.link.length_errors == 1 and s.force_n == 100.0
     fake.status(CmdTimeout=1)
     fake.send("DRV_Status", {**{n: 0 for n in P.fault_signals()}, "Sts_DriverState": 0, "Sts_OutputEnabled": 0,
                              "Sts_FaultActive": 0, "Sts_SupplyVoltage": 24.0, "Sts_Temperature": 25,
                              "Sts_ProtocolVersion": P.version}, corrupt=True)
     drv.read(time.monotonic())
-    assert drv.crc_errors == 2 and drv.active_faults() == ["CmdTimeout"]
+    assert drv.link.crc_errors == 2 and drv.active_faults() == ["CmdTimeout"]
 
 
 def test_repeated_counter_rejected_jump_counted(link):
@@ -333,20 +333,20 @@ def test_repeated_counter_rejected_jump_counted(link):
     fake.telemetry(force=1.0, counter=5)
     fake.telemetry(force=2.0, counter=5)   # replayed / stale: rejected
     s = drv.read(time.monotonic())
-    assert s.force_n == 1.0 and drv.counter_repeats == 1
+    assert s.force_n == 1.0 and drv.link.counter_repeats == 1
     fake.telemetry(force=3.0, counter=7)   # one frame lost: tolerated (max_lost 1), accepted, counted
     s = drv.read(time.monotonic())
-    assert s.force_n == 3.0 and drv.counter_jumps == 1 and drv.lost_frames == 1
+    assert s.force_n == 3.0 and drv.link.counter_jumps == 1 and drv.link.lost_frames == 1
     fake.telemetry(force=4.0, counter=10)  # two lost: more than tolerated, rejected (counted), resync
     s = drv.read(time.monotonic())
-    assert s.force_n == 3.0 and drv.counter_jumps == 2 and drv.lost_frames == 3
+    assert s.force_n == 3.0 and drv.link.counter_jumps == 2 and drv.link.lost_frames == 3
     fake.telemetry(force=5.0, counter=11)
     assert drv.read(time.monotonic()).force_n == 5.0
     fake.telemetry(force=1.0, counter=9)   # an old frame replayed out of order: never fresh data
     fake.telemetry(force=6.0, counter=12)  # the next real one jumps from the replay's counter: also rejected
     fake.telemetry(force=7.0, counter=13)
     s = drv.read(time.monotonic())
-    assert s.force_n == 7.0 and drv.counter_repeats == 1 and drv.counter_jumps == 4
+    assert s.force_n == 7.0 and drv.link.counter_repeats == 1 and drv.link.counter_jumps == 4
 
 
 def test_unknown_ids_counted(link):
@@ -356,7 +356,7 @@ def test_unknown_ids_counted(link):
     fake.bus.send(can.Message(arbitration_id=0x180, data=bytes(8), is_extended_id=True))
     fake.telemetry(force=7.0)
     s = drv.read(time.monotonic())
-    assert drv.unknown_frames == 3 and s.force_n == 7.0 and drv.crc_errors == 0
+    assert drv.link.unknown_frames == 3 and s.force_n == 7.0 and drv.link.crc_errors == 0
 
 
 def test_error_frames_decoded(link):
@@ -366,15 +366,15 @@ def test_error_frames_decoded(link):
         fake.bus.send(can.Message(arbitration_id=cls, data=data, is_error_frame=True, is_extended_id=False))
         drv.read(time.monotonic())
     err(0x004, bytes([0, 0x08, 0, 0, 0, 0, 0, 0]))
-    assert drv.bus_state == BUS_ERROR_WARNING
+    assert drv.errors.bus_state == BUS_ERROR_WARNING
     err(0x004 | 0x200, bytes([0, 0x20, 0, 0, 0, 0, 130, 7]))
-    assert drv.bus_state == BUS_ERROR_PASSIVE and (drv.tx_error_counter, drv.rx_error_counter) == (130, 7)
+    assert drv.errors.bus_state == BUS_ERROR_PASSIVE and (drv.errors.tx_error_counter, drv.errors.rx_error_counter) == (130, 7)
     err(0x040)
-    assert drv.bus_off and drv.bus_state == BUS_OFF and drv.bus_off_events == 1
+    assert drv.errors.bus_off and drv.errors.bus_state == BUS_OFF and drv.errors.bus_off_events == 1
     err(0x040)
-    assert drv.bus_off_events == 1
+    assert drv.errors.bus_off_events == 1
     err(0x100)
-    assert not drv.bus_off and drv.bus_state == BUS_ERROR_ACTIVE and drv.restarts == 1
+    assert not drv.errors.bus_off and drv.errors.bus_state == BUS_ERROR_ACTIVE and drv.errors.restarts == 1
     err(0x004, bytes([0, 0x01, 0, 0, 0, 0, 0, 0]))
     err(0x001 | 0x002 | 0x008 | 0x010 | 0x020 | 0x080)
     c = drv.counters()
@@ -445,7 +445,7 @@ def test_closed_loop_reaches_a_1000_n_step_within_2_percent(chan):
         s = cycle.tick(time.monotonic(), t)  # the PC: read -> PID -> command out
         forces.append(s.force_n)
     assert sim.faults == 0 and sim.state is DriverState.ARMED
-    assert drv.crc_errors == drv.counter_repeats == drv.counter_jumps == drv.unknown_frames == 0
+    assert drv.link.crc_errors == drv.link.counter_repeats == drv.link.counter_jumps == drv.link.unknown_frames == 0
     assert sim.counter_errors == sim.crc_errors == 0 and sim.commands == n - 1  # the last one is still in flight
     tail = forces[-int(0.3 / dt):]
     assert max(abs(f - 1000.0) for f in tail) <= 20.0, (min(tail), max(tail))

@@ -45,28 +45,9 @@ TLM_TIMEOUT_S = 0.05 if __import__("os").environ.get("EWBD_VCAN_MODE") == "nativ
 
 
 def _launchers() -> tuple[str, str, list[str]]:
-    """The command lines of the firmware simulator and the daemon. The intended ones are
-    ``python -m ewbd firmware-sim`` and ``python -m ewbd run --backend vcan``; until the
-    CLI registers the subcommand and the backend, equivalent shims (noted in the output)."""
-    import subprocess
-    # asked of a fresh interpreter: this one may have imported ewbd.drivers.socketcan already
-    probe = ("import json; from ewbd.cli import build_parser; from ewbd.drivers import BACKENDS; "
-             "print(json.dumps([list(build_parser()._subparsers._group_actions[0].choices), list(BACKENDS)]))")
-    cp = subprocess.run([PY, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=60, check=True)
-    choices, backends = json.loads(cp.stdout.strip().splitlines()[-1])
-    notes = []
-    if "firmware-sim" in choices:
-        fw = f"{PY} -m ewbd firmware-sim"
-    else:
-        fw = f"{PY} -m ewbd.firmware_sim"
-        notes.append("firmware-sim not in ewbd.cli yet: using python -m ewbd.firmware_sim")
-    if "vcan" in backends:
-        run = f"{PY} -m ewbd run"
-    else:
-        shim = "import ewbd.drivers.socketcan; from ewbd.cli import main; raise SystemExit(main())"
-        run = f"{PY} -c {shlex.quote(shim)} run"
-        notes.append("backend vcan not registered by ewbd.drivers yet: importing ewbd.drivers.socketcan first")
-    return fw, run, notes
+    """The command lines of the firmware simulator and the daemon (no notes any more: both
+    are registered in ewbd.cli)."""
+    return f"{PY} -m ewbd firmware-sim", f"{PY} -m ewbd run", []
 
 
 def _candump(path: Path, db) -> dict[str, list[tuple[float, dict]]]:

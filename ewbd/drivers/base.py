@@ -7,16 +7,11 @@ name from ``BACKENDS``. The loop calls, each period, ``read(now)`` -> control ->
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from enum import IntEnum
 from typing import ClassVar, NamedTuple
 
+from firmware_protocol import DriverState  # the driver's own state, from the DBC's value table
 
-class DriverState(IntEnum):
-    """The driver's own state, as it reports it."""
-
-    DISARMED = 0
-    ARMED = 1
-    FAULT = 2
+__all__ = ["BACKENDS", "DriverHealth", "DriverState", "MotorDriver", "TelemetrySample", "register"]
 
 
 class TelemetrySample:

@@ -41,24 +41,16 @@ driver's accepted range) and the supply.
 """
 from __future__ import annotations
 
-import argparse
 import math
-import signal
-import sys
 from typing import Any
 
-from ewbd.drivers.base import DriverState
-from ewbd.errors import ConfigError, EwbdError
-from firmware_protocol import (DRIVER_NODE, CrcError, LengthError, get_protocol,
-                               wrap_counts)
+from firmware_protocol import DRIVER_NODE, CrcError, DriverState, LengthError, get_protocol, wrap_counts
+from firmware_protocol.bus import FrameSender
+from firmware_protocol.codec import FAULT_MARKER
+from sim_backend.plant import Plant
+from sim_backend.sensors import Sensors
 
 EVENT_RESYNC_S = 1.0
-
-
-class FirmwareSimError(EwbdError):
-    """The firmware simulator cannot run (bad arguments, bus failure)."""
-
-    exit_code = 2
 
 
 class FirmwareSim:
@@ -68,16 +60,14 @@ class FirmwareSim:
     def __init__(self, config, bus, rate_hz: float | None = None, *, protocol_version: int | None = None,
                  latch_bad_frames: bool = True, max_lost: int = 1, supply_v: float = 24.0,
                  temperature_c: float = 25.0, max_voltage_v: float = 12.0):
-        import can  # noqa: F401  (the bus is a python-can bus)
-        from sim_backend.plant import Plant
-        from sim_backend.sensors import Sensors
+        import can  # the bus is a python-can bus
         self._can = can
         self.config = config
         self.bus = bus
         self.proto = proto = get_protocol()
         self.rate_hz = float(rate_hz or config.loop.rate_hz)
         if not self.rate_hz > 0:
-            raise FirmwareSimError(f"firmware rate {self.rate_hz!r} Hz: must be > 0")
+            raise ValueError(f"firmware rate {self.rate_hz!r} Hz: must be > 0")
         self.dt_s = 1.0 / self.rate_hz
         self.plant = Plant(config.plant, self.dt_s)
         self.sensors = Sensors(config.sensors)
@@ -91,11 +81,9 @@ class FirmwareSim:
         self.temperature_c = temperature_c
         self.max_voltage_v = min(max_voltage_v, supply_v)
         self._fault_names = tuple(proto.fault_signals("DRV_Status"))
-        self.bit = {n.split("_Flt_", 1)[1]: 1 << i for i, n in enumerate(self._fault_names)}
+        self.bit = {n.split(FAULT_MARKER, 1)[1]: 1 << i for i, n in enumerate(self._fault_names)}
         self._ids = {proto.frame_id(n): n for n in proto.rx_frames(DRIVER_NODE)}
-        self._tx_counter = {n: 0 for n in proto.tx_frames(DRIVER_NODE)}
-        self._msgs = {n: can.Message(arbitration_id=proto.frame_id(n), is_extended_id=False,
-                                     data=bytes(proto.spec(n).dlc)) for n in proto.tx_frames(DRIVER_NODE)}
+        self.sender = FrameSender(bus, DRIVER_NODE, proto)
         self._i_lim = proto.signal_range("DRV_Telemetry", "Tlm_Current")
         self._f_lim = proto.signal_range("DRV_Telemetry", "Tlm_ClampForce")
         self.reset()
@@ -122,7 +110,7 @@ class FirmwareSim:
         # counters
         self.rx_frames = self.commands = self.crc_errors = self.length_errors = 0
         self.counter_errors = self.unknown_frames = self.error_frames = 0
-        self.tx_frames = self.tx_errors = self.rx_errors = 0
+        self.rx_errors = 0
         self.telemetry_sent = self.status_sent = 0
         self.estops = self.fault_resets = 0
 
@@ -210,17 +198,7 @@ class FirmwareSim:
 
     # ------------------------------------------------------------------ send
     def _send(self, name: str, signals: dict) -> None:
-        counter = self._tx_counter[name]
-        _, data = self.proto.encode(name, signals, counter)
-        msg = self._msgs[name]
-        msg.data = bytearray(data)
-        try:
-            self.bus.send(msg, timeout=0)
-        except (self._can.CanError, OSError):
-            self.tx_errors += 1
-            return
-        self._tx_counter[name] = (counter + 1) & 0x0F
-        self.tx_frames += 1
+        self.sender.send(name, signals)
 
     def _status_signals(self) -> dict[str, Any]:
         bits = self.faults | self.reported
@@ -300,106 +278,6 @@ class FirmwareSim:
 
     def counters(self) -> dict[str, int]:
         keys = ("rx_frames", "commands", "crc_errors", "length_errors", "counter_errors", "unknown_frames",
-                "error_frames", "tx_frames", "tx_errors", "telemetry_sent", "status_sent", "estops",
-                "fault_resets")
-        return {k: getattr(self, k) for k in keys}
-
-
-# ------------------------------------------------------------------- process
-def run_firmware(config, channel: str, rate_hz: float, duration_s: float | None,
-                 interface: str = "socketcan", **sim_kwargs: Any) -> int:
-    import can
-
-    from ewbd.drivers.socketcan import check_interface
-    from ewbd.errors import InterfaceError
-    from ewbd.loop.clock import Deadlines, MonotonicClock
-    proto = get_protocol()
-    filters = None
-    if interface == "socketcan":
-        check_interface(channel, config.can.bitrate)
-        filters = proto.can_filters(DRIVER_NODE)
-    try:
-        bus = can.Bus(interface=interface, channel=channel, can_filters=filters)
-    except (OSError, can.CanError) as exc:
-        raise InterfaceError(f"CAN interface {channel}: cannot open ({exc})") from None
-    if filters is not None and not getattr(bus, "_is_filtered", False):
-        bus.set_filters(None)
-    stop = []
-
-    def on_signal(signum, _frame):
-        stop.append(signum)
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    sim = None
-    try:
-        sim = FirmwareSim(config, bus, rate_hz, **sim_kwargs)
-        clock = MonotonicClock()
-        start = clock.now()
-        dl = Deadlines(start, sim.dt_s)
-        end = None if duration_s is None else start + duration_s
-        print(f"ewbd firmware-sim: {channel} ({interface}), {sim.rate_hz:g} Hz, protocol v{sim.protocol_version}, "
-              f"command timeout {sim.command_timeout_s:g} s", file=sys.stderr, flush=True)
-        missed = 0
-        while not stop:
-            clock.sleep_until(dl.deadline_s)
-            now = clock.now()
-            if end is not None and now >= end:
-                break
-            sim.step(now, 1 + missed)
-            missed = dl.advance(clock.now())
-        sim.output_off()
-        c = sim.counters()
-        print("ewbd firmware-sim: stopped (" + ", ".join(f"{k} {v}" for k, v in c.items())
-              + f", overruns {dl.overruns}, skipped {dl.skipped}, faults 0x{sim.faults:x})",
-              file=sys.stderr, flush=True)
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        bus.shutdown()
-    return 0
-
-
-def cmd_firmware_sim(args) -> int:
-    from ewbd.config import load_config
-    extra = []
-    if args.rate is not None:
-        if not args.rate > 0:
-            raise ConfigError(f"--rate {args.rate:g}: must be > 0 Hz")
-        extra.append(f"loop.rate_hz={args.rate!r}")
-    if args.duration is not None and args.duration < 0:
-        raise ConfigError(f"--duration {args.duration:g}: must be >= 0 s")
-    config, _ = load_config(args.config, list(args.overrides) + extra)
-    channel = args.channel or config.can.channel or "vcan0"
-    return run_firmware(config, channel, config.loop.rate_hz, args.duration, args.interface)
-
-
-def add_parser(subparsers) -> None:
-    """Register ``firmware-sim`` on the ``ewbd`` command line."""
-    p = subparsers.add_parser("firmware-sim", help="simulated driver firmware on a CAN interface (for vcan tests)",
-                              description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--channel", metavar="IF", help="CAN interface (default: can.channel, else vcan0)")
-    p.add_argument("--rate", type=float, metavar="HZ", help="firmware period rate (default: loop.rate_hz)")
-    p.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one dotted config key, e.g. can.command_timeout_s=0.1 (repeatable)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGTERM)")
-    p.add_argument("--interface", default="socketcan", choices=("socketcan", "virtual"),
-                   help="python-can interface (default socketcan)")
-    p.set_defaults(func=cmd_firmware_sim)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry (``python -m ewbd.firmware_sim``) until the CLI registers it."""
-    parser = argparse.ArgumentParser(prog="ewbd")
-    add_parser(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["firmware-sim", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return int(args.func(args) or 0)
-    except EwbdError as exc:
-        print(f"ewbd: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+                "error_frames", "telemetry_sent", "status_sent", "estops", "fault_resets")
+        return {**{k: getattr(self, k) for k in keys}, "tx_frames": self.sender.tx_frames,
+                "tx_errors": self.sender.tx_errors}
