@@ -35,3 +35,7 @@ service:
   log_rotate_mb: 512             # ... or at this size, whichever first
   log_keep_days: 30              # older MCAP files in logging.directory are deleted
   log_keep_gb: 20                # ... and the oldest while the total exceeds this
+
+# Tuned gains: `ewbd tune --write tuned.yaml` writes a controller: section to merge here (README:
+# Controller tuning), e.g. docs/tuning/robust-mu-0.35-0.45.yaml (robust over mu 0.35..0.45). Its ki
+# (2.45e-3) is above the service.settable range above: widen it before applying it with ewbctl set.

@@ -530,7 +530,10 @@ def infeasible_message(result: dict) -> str:
         parts.append(f"{k} {'unbounded' if v is None else format(v * sc, '.4g')}{(' ' + unit) if unit else ''}")
     gains = ", ".join(f"{k}={_yaml_value(v)}" for k, v in result["gains"].items()
                       if k in STRUCTURES[result["structure"]])
-    return (f"tune: the constraints cannot be met for {', '.join(sorted({str(r['mu']) for r in result['table']}))}"
+    where = sorted({(r["geometry"], r["mu"]) for r in result["table"]})
+    label = (", ".join(f"mu {mu:g}" for _, mu in where) if len({g for g, _ in where}) == 1
+             else ", ".join(f"{g} mu {mu:g}" for g, mu in where))
+    return (f"tune: the constraints cannot be met for {label}"
             f" within the bounds; best found ({gains}) misses: {'; '.join(parts)} (worst case)")
 
 
