@@ -86,6 +86,16 @@ def test_status_line_in_systemctl_status(run):
                      run.text("status-armed")), run.text("status-armed")
 
 
+def test_realtime_settings_apply_in_the_sandbox(run):
+    # the example config: the loop thread SCHED_FIFO 80 (on the guest's CPU 0), mlockall
+    rows = [ln.split() for ln in run.text("threads").splitlines() if ln.strip()]
+    fifo = [r for r in rows if r[1] == "FF"]
+    assert len(fifo) == 1 and fifo[0][2] == "80" and fifo[0][3] == "0", rows  # the loop thread only
+    locked_kb = int(run.text("vmlck").split()[1])
+    assert locked_kb > 10_000, run.text("vmlck")
+    assert not journal_lines(run.text("journal-first"), r"realtime: .* not "), "a real-time setting was refused"
+
+
 def test_socket_mode_owner_and_operators(run):
     assert run.text("sock").strip() == "srw-rw---- ewbd ewbd"
     assert run.rc("ewbctl-alice") == 0, run.text("ewbctl-alice")           # alice is in group ewbd

@@ -14,6 +14,11 @@ rec show-after-start systemctl show ewbd.service -p ActiveState -p SubState -p T
   -p NRestarts -p TimeoutStopUSec -p UnitFileState -p BindsTo
 rec status-after-start systemctl status ewbd.service --no-pager -l -n 0
 rec sock stat -c '%A %U %G' /run/ewbd/control.sock
+# the real-time settings in the sandbox (CAP_SYS_NICE, CAP_IPC_LOCK): the loop thread's class,
+# priority and CPU, and the locked memory
+MAIN=$(prop ewbd.service MainPID)
+rec threads ps -L -o tid=,cls=,rtprio=,psr=,comm= -p "$MAIN"
+rec vmlck grep VmLck "/proc/$MAIN/status"
 rec fwsim-show systemctl show ewbd-firmware-sim.service -p ActiveState -p SubState -p DynamicUser -p MainPID
 
 # --- operators: alice (group ewbd) and bob (not)
