@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ewbd.ewbctl import ControlClient  # noqa: E402
+from ewbd.service.ewbctl import ControlClient  # noqa: E402
 from ewbd.service.control import ControlServer  # noqa: E402
 from ewbd.service.protocol import Limits, RequestError, validate_request  # noqa: E402
 

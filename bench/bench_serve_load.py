@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ewbd.ewbctl import ControlClient, request
+from ewbd.service.ewbctl import ControlClient, request
 from ewbd.mcaplog.reader import read_log
 
 

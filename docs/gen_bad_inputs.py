@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-EXE = {"ewbd": [sys.executable, "-m", "ewbd"], "ewbctl": [sys.executable, "-m", "ewbd.ewbctl"]}
+EXE = {"ewbd": [sys.executable, "-m", "ewbd"], "ewbctl": [sys.executable, "-m", "ewbd.service.ewbctl"]}
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 

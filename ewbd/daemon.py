@@ -30,6 +30,7 @@ from ewbd.loop.runner import WARNING, LoopReport, LoopRunner, NullSink
 from ewbd.mcaplog.writer import check_log_path
 from ewbd.profiles import Profile
 from ewbd.errors import ProfileError
+from ewbd.events import level_name
 from ewbd.safety import DETECTIONS, Safety, check_timeouts_fit_rate
 from ewbd.service.notify import LoopNotifier, Notifier
 
@@ -103,8 +104,6 @@ class _EventPrinter(threading.Thread):
     Overruns are summarized: at most one line per ``overrun_interval_s`` with the count since
     the previous line (the /ewb/events channel and the counters keep every one)."""
 
-    NAMES = {1: "debug", 2: "info", 3: "warning", 4: "error", 5: "fatal"}
-
     def __init__(self, q: queue.Queue, stream, overrun_interval_s: float = 1.0):
         super().__init__(name="ewbd-events", daemon=True)
         self.q, self.stream, self.done = q, stream, threading.Event()
@@ -113,7 +112,7 @@ class _EventPrinter(threading.Thread):
         self._overrun_line_s = -float("inf")            # run time of the last overrun line
 
     def _line(self, t: float, level: int, name: str, message: str) -> None:
-        self.stream.write(f"ewbd: {self.NAMES.get(level, level)}: [{t:9.3f} s] {name}: {message}\n")
+        self.stream.write(f"ewbd: {level_name(level)}: [{t:9.3f} s] {name}: {message}\n")
 
     def _flush_overruns(self, t: float) -> None:
         n = len(self._overruns)
@@ -207,8 +206,7 @@ def check_profile_limits(profile: Profile, config: EwbdConfig) -> None:
 def safe_close(driver, sink) -> object:
     """Safe state on the driver, then close it and the log (whatever failed before)."""
     try:
-        driver.command_voltage(0.0)
-        driver.disable()
+        driver.safe_state()
     except Exception:  # noqa: BLE001  a dead backend is already safe
         pass
     finally:

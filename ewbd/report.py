@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 
 from ewbd.errors import EwbdError, LogPathError
+from ewbd.events import level_name
+from ewbd.mcaplog.records import LOOP_STATE_CODES
 from ewbd.metrics import StepMetrics, format_table, step_metrics
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-STATE_NAMES = {0: "disarmed", 1: "armed", 2: "fault"}  # /ewb/control.loop_state
-DISARMED, ARMED, FAULT = 0, 1, 2
-LEVEL_NAMES = {1: "debug", 2: "info", 3: "warning", 4: "error", 5: "fatal"}
+STATE_NAMES = {code: name for name, code in LOOP_STATE_CODES.items()}  # /ewb/control.loop_state
+DISARMED, ARMED, FAULT = (LOOP_STATE_CODES[k] for k in ("disarmed", "armed", "fault"))
 TEXT_EVENTS_MAX = 100  # the text report lists at most this many events (--json lists all)
 
 
@@ -155,7 +156,7 @@ def report_steps(log, s: dict | None = None) -> list[ReportStep]:
 
 def report_events(log, t0_ns: int) -> list[dict]:
     """Every /ewb/events entry, time since the first tick."""
-    return [{"t_s": (e.log_time_ns - t0_ns) / 1e9, "level": LEVEL_NAMES.get(e.level, str(e.level)),
+    return [{"t_s": (e.log_time_ns - t0_ns) / 1e9, "level": level_name(e.level),
              "name": e.name, "message": e.message} for e in log.events]
 
 

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from ewbd import ewbctl
+from ewbd.service import ewbctl
 from ewbd.service.control import ControlServer
 
 EWBD = [sys.executable, "-m", "ewbd"]
-EWBCTL = [sys.executable, "-m", "ewbd.ewbctl"]
+EWBCTL = [sys.executable, "-m", "ewbd.service.ewbctl"]
 
 
 def _run(cmd, cwd, env=None, timeout=120):

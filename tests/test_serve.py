@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 
-from ewbd.ewbctl import main as ewbctl_main
-from ewbd.ewbctl import ControlClient, request
+from ewbd.service.ewbctl import main as ewbctl_main
+from ewbd.service.ewbctl import ControlClient, request
 from ewbd.mcaplog.reader import read_log
 from tests.test_service_notify import _fields
 

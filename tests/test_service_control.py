@@ -14,7 +14,7 @@ from dataclasses import asdict
 
 import pytest
 
-from ewbd import ewbctl
+from ewbd.service import ewbctl
 from ewbd.service.control import ControlServer, ControlSocketError
 from ewbd.service.protocol import Limits, RequestError, validate_request
 

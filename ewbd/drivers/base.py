@@ -86,11 +86,16 @@ class MotorDriver(ABC):
         """Health on the loop clock; backends with a bus override this."""
         return DriverHealth(self.sample_age_s(now_s), 0.0, 0, "ok")
 
+    def safe_state(self) -> None:
+        """The safe state: 0 V commanded first, then the output disabled (the one sequence
+        every stop, fault and exit uses)."""
+        self.command_voltage(0.0)
+        self.disable()
+
     def estop(self) -> bool:
         """Emergency stop: the output off now and until enabled again. A backend with an
         E-stop frame sends it (returns True when sent); the default only disables."""
-        self.command_voltage(0.0)
-        self.disable()
+        self.safe_state()
         return True
 
     def reset_faults(self) -> bool:

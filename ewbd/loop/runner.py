@@ -15,6 +15,7 @@ from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from ewbd.events import Level
 from ewbd.loop.clock import Deadlines
 from ewbd.loop.cycle import ControlCycle
 from ewbd.loop.setpoint import Programme, SetpointSource
@@ -28,8 +29,8 @@ _NO_PLANT = (NAN, NAN, NAN, NAN, NAN, NAN)
 _STATE_CODE = {st: LOOP_STATE_CODES[st.value] for st in LoopState}
 _STATS_CAPACITY = 1 << 20  # per-tick timing kept for percentiles (about 17 min at 1 kHz)
 
-# /ewb/events levels (foxglove.Log)
-DEBUG, INFO, WARNING, ERROR, FATAL = 1, 2, 3, 4, 5
+# /ewb/events levels (foxglove.Log), under the names the loop's callers import
+DEBUG, INFO, WARNING, ERROR, FATAL = Level
 
 
 class LogSink:
@@ -167,10 +168,9 @@ class LoopRunner:
             self.report.event_lines_dropped += 1
 
     def _safe_state(self) -> None:
-        """0 V first, then the output off. Never raises: a dead backend is already safe."""
+        """The driver's safe state. Never raises: a dead backend is already safe."""
         try:
-            self.driver.command_voltage(0.0)
-            self.driver.disable()
+            self.driver.safe_state()
         except Exception as exc:  # noqa: BLE001
             self.report.events.append((self.clock.now(), ERROR, "safe-state", f"could not command it: {exc}"))
 
