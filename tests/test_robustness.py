@@ -103,6 +103,7 @@ def test_closed_loop_poles_equal_python_control_feedback(controller, geometry):
     assert np.max(np.abs(ours)) < 1.0 and np.max(np.abs(ref)) < 1.0
 
 
+@pytest.mark.filterwarnings("ignore:Badly conditioned filter coefficients")  # python-control sampling kd = 0
 def test_stability_boundary_brackets_the_python_control_verdict():
     # this PI loop (no derivative) is stable at mu 0.30 and loses stability as the friction, and with it
     # the plant's gain, rises (at about mu 0.345, below self-locking)
@@ -153,3 +154,10 @@ def test_robustness_bad_input_is_one_line_exit_2(args, needle):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0]
+
+
+def test_robustness_plot(tmp_path):
+    out = tmp_path / "rob.png"
+    r = _cli("--mu", "0.35", "--geometry", "optimized", "--plot", str(out))
+    assert r.returncode == 0, r.stderr
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -152,9 +152,10 @@ def test_full_robust_tuning_reproduces_the_checked_in_result(tmp_path):
 
 
 def test_write_saves_a_loadable_snippet_and_refuses_to_overwrite(tmp_path):
-    out = tmp_path / "tuned.yaml"
-    r = _ewbd("tune", "--mu", "0.35", "--structure", "pid", "--write", str(out), *QUICK)
+    out, png = tmp_path / "tuned.yaml", tmp_path / "tuned.png"
+    r = _ewbd("tune", "--mu", "0.35", "--structure", "pid", "--write", str(out), "--plot", str(png), *QUICK)
     assert r.returncode == 0, r.stderr
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     config, _ = load_config(out)
     snippet = yaml.safe_load(out.read_text())
     assert set(snippet) == {"controller"}
@@ -193,3 +194,34 @@ def test_progress_bar_does_not_change_the_search(capsys):
     shown = tune(config, scenarios, progress=True)
     assert "ewbd tune" in capsys.readouterr().err
     assert shown["gains"] == quiet["gains"] and shown["evaluations"] == quiet["evaluations"]
+
+
+def test_feasibility_rule_ranks_feasible_first_then_by_violation():
+    from ewbd.tune import METRICS, PENALTY, scalar, violations
+    config, _ = load_config()
+    tun = config.tuning
+    good = dict(overshoot_pct=4.0, rise_time_s=0.15, settling_time_s=0.6, sse_pct=0.01, peak_voltage_v=12.0,
+                time_at_limit_s=0.01, peak_current_a=9.0, gain_margin_db=15.0, phase_margin_deg=40.0,
+                delay_margin_s=0.04, spectral_radius=0.9999, itae=0.5, iae=0.1, gain_crossover_radps=15.0)
+
+    def m(**change):
+        return np.array([[{**good, **change}[k] for k in METRICS]])
+    assert scalar(m(), tun, "itae") == 0.5                       # feasible: the objective itself
+    assert sum(violations(m(), tun).values()) == 0.0
+    slightly = scalar(m(overshoot_pct=5.5), tun, "itae")
+    badly = scalar(m(overshoot_pct=8.0), tun, "itae")
+    assert PENALTY < slightly < badly                           # infeasible: ranked by how far it misses
+    assert slightly == pytest.approx(PENALTY + 0.5 / 5.0)       # violations normalized by their target
+    assert scalar(m(phase_margin_deg=29.0), tun, "itae") > PENALTY
+    assert violations(m(spectral_radius=1.001), tun)["stable"] > 0
+    # the worst case over scenarios decides: one bad scenario makes the set infeasible
+    two = np.vstack([m(), m(rise_time_s=0.25)])
+    assert violations(two, tun)["rise"] == pytest.approx(0.25)
+
+
+def test_tuning_schema_refuses_bad_bounds_naming_the_key():
+    from ewbd.errors import ConfigError
+    with pytest.raises(ConfigError, match="tuning.bounds"):
+        load_config(overrides=["tuning.bounds.kp=[1e-3, 1e-4]"])
+    with pytest.raises(ConfigError, match="tuning.max_overshoot_pct"):
+        load_config(overrides=["tuning.max_overshoot_pct=-1"])
