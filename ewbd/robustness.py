@@ -213,15 +213,28 @@ def stability_boundaries(params: PlantParams, controller: ControllerParams, dt_s
             "mu_unstable_above": min(above) if above else None, "mu_unstable_below": max(below) if below else None}
 
 
-def pole_summary(poles: np.ndarray, dt_s: float) -> dict:
-    """Spectral radius, the least damping ratio, and the poles as s = ln(z)/T (rad/s)."""
+UNTOUCHED_TOL = 1e-6  # a closed-loop pole this close (in z) to an open-loop plant pole: a mode the loop leaves alone
+
+
+def pole_summary(poles: np.ndarray, dt_s: float, plant_poles: np.ndarray | None = None) -> dict:
+    """Spectral radius, the least damping ratio, and the poles as s = ln(z)/T (rad/s).
+
+    With ``plant_poles``: also the least damping ratio over the poles the loop moves
+    (``min_damping_ratio_loop``), leaving out plant modes the controller does not touch (the
+    screw mode, whose closed-loop pole sits within 1e-7 of its open-loop one and would
+    otherwise always be the least damped)."""
     s = np.log(poles.astype(complex)) / dt_s
     wn = np.abs(s)
     zeta = np.where(wn > 0, -s.real / np.where(wn > 0, wn, 1.0), 1.0)
     order = np.argsort(wn)
-    return {"spectral_radius": float(np.max(np.abs(poles))), "min_damping_ratio": float(np.min(zeta)),
-            "poles_z": [[float(p.real), float(p.imag)] for p in poles[order]],
-            "poles_s_radps": [[float(v.real), float(v.imag)] for v in s[order]]}
+    out = {"spectral_radius": float(np.max(np.abs(poles))), "min_damping_ratio": float(np.min(zeta)),
+           "poles_z": [[float(p.real), float(p.imag)] for p in poles[order]],
+           "poles_s_radps": [[float(v.real), float(v.imag)] for v in s[order]]}
+    if plant_poles is not None:
+        untouched = np.min(np.abs(poles[:, None] - plant_poles[None, :]), axis=1) < UNTOUCHED_TOL
+        out["untouched_plant_modes"] = int(np.count_nonzero(untouched))
+        out["min_damping_ratio_loop"] = float(np.min(zeta[~untouched])) if np.any(~untouched) else None
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -253,7 +266,7 @@ def analyze(config: EwbdConfig, step_force_n: float, hold_s: float) -> dict:
     plant = SampledPlant(config.plant, dt)
     coeffs = PID(config.controller, dt).coefficients()
     return {"geometry": config.plant.geometry, "mu": config.plant.mu, "step": m,
-            "margins": plant.margins(coeffs).as_dict(), "poles": pole_summary(plant.closed_loop_poles(coeffs), dt)}
+            "margins": plant.margins(coeffs).as_dict(), "poles": pole_summary(plant.closed_loop_poles(coeffs), dt, np.linalg.eigvals(plant.ad))}
 
 
 def robustness(config: EwbdConfig, mus: list[float], geometries: list[str]) -> dict:
@@ -277,7 +290,7 @@ def _fmt(x, spec: str, scale: float = 1.0) -> str:
 
 def format_robustness(rep: dict) -> str:
     head = (f"{'geometry':<9} {'mu':>5} {'rise ms':>8} {'OS %':>6} {'settle ms':>9} {'sse N':>7} {'V pk':>6} "
-            f"{'lim ms':>6} {'I pk A':>6} {'GM dB':>6} {'PM deg':>6} {'DM ms':>6} {'wc r/s':>6} {'max|z|':>10} {'ζ min':>9}")
+            f"{'lim ms':>6} {'I pk A':>6} {'GM dB':>6} {'PM deg':>6} {'DM ms':>6} {'wc r/s':>6} {'max|z|':>10} {'ζ loop':>6}")
     lines = [f"configured controller, {rep['step_force_n']:g} N step, {rep['rate_hz']:g} Hz", head]
     for r in rep["rows"]:
         s, mg, p = r["step"], r["margins"], r["poles"]
@@ -287,7 +300,8 @@ def format_robustness(rep: dict) -> str:
                      f"{s['time_at_limit_s'] * 1e3:6.0f} {s.get('peak_current_a', 0):6.2f} "
                      f"{_fmt(mg['gain_margin_db'], '6.2f')} {_fmt(mg['phase_margin_deg'], '6.1f')} "
                      f"{_fmt(mg['delay_margin_s'], '6.1f', 1e3)} {_fmt(mg['gain_crossover_radps'], '6.2f')} "
-                     f"{p['spectral_radius']:10.8f} {p['min_damping_ratio']:9.2e}")
+                     f"{p['spectral_radius']:10.8f} {_fmt(p['min_damping_ratio_loop'], '6.3f')}")
+    lines.append("ζ loop: least damping ratio of the poles the loop moves (the screw mode, untouched, is left out)")
     lines.append("closed-loop poles, s = ln(z)/T in rad/s, slowest first:")
     for r in rep["rows"]:
         ps = ", ".join(f"{re:.3g}{im:+.3g}j" for re, im in r["poles"]["poles_s_radps"])

@@ -142,6 +142,9 @@ def test_robustness_cli_json():
     # the figure for the reference gains at mu 0.45: about 23 % overshoot
     assert 20 < ref["step"]["overshoot_pct"] < 26
     assert len(ref["poles"]["poles_z"]) == 7 and ref["poles"]["spectral_radius"] < 1
+    # the screw mode's pair is left alone by the loop; the moved poles are well damped
+    assert ref["poles"]["untouched_plant_modes"] == 2
+    assert ref["poles"]["min_damping_ratio"] < 1e-5 < 0.3 < ref["poles"]["min_damping_ratio_loop"]
     assert ref["margins"]["phase_margin_deg"] > 0
     for lim in rep["limits"]:
         assert lim["mu_self_locking"] == pytest.approx(math.tan(math.radians(24.5)))
