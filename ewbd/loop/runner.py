@@ -416,7 +416,10 @@ class LoopRunner:
                 result = fn(self, now_s)
             except Exception as exc:  # noqa: BLE001  a bad request must not end the loop
                 result = {"ok": False, "error": str(exc)}
-            reply(result)
+            try:
+                reply(result)
+            except Exception:  # noqa: BLE001  a requester that gave up must not end the loop either
+                pass
 
     def _post_status(self, k, late_us, overruns, setpoint, s) -> None:
         snap = {"tick": k, "t_s": k * self.period_s, "lateness_us": late_us, "overruns": overruns,

@@ -1,23 +1,22 @@
-"""The control socket: a Unix stream socket served by one thread (selectors, non-blocking).
+"""The control socket: a Unix stream socket served by one thread running asyncio.
 
 Line-delimited JSON: one request object per line in, one reply object per line out, in
-order (an empty line too gets an error reply). The handler (the daemon's: validate, hand to the loop through a bounded queue)
-runs in the server thread and must not block: it returns the reply, or a
-``concurrent.futures.Future`` of it that another thread (the loop) resolves. While a
-client's reply is pending, its further lines wait (replies stay in order) and every other
-client is served; a reply not resolved within ``reply_timeout_s`` is answered with an
-error. So a stalled loop never stalls the server: an E-stop from another client is read
-and flagged at once.
+order (an empty line too gets an error reply). asyncio's stream server gives the line
+limit, the buffering and the timeouts; what is ewbd's own is the protocol, the handler
+and the request budget that protects the control loop:
 
-Nothing a client does can stall the server or another client:
-
+* the handler (the daemon's: validate, hand to the loop through a bounded queue) runs in
+  the server thread and never blocks: it returns the reply, or a
+  ``concurrent.futures.Future`` of it that another thread (the loop) resolves; a reply not
+  resolved within ``reply_timeout_s`` is answered with an error. So a stalled loop never
+  stalls the server: an E-stop from another client is read and flagged at once;
 * input is bounded: a line longer than ``max_line_bytes`` gets an error reply, then the
   connection is closed;
 * output is bounded: a client whose unsent replies exceed ``max_reply_backlog_bytes``
   (it sends but never reads) is dropped;
-* a client is served at most ``max_requests_per_round`` lines before the others get a
-  turn, and the thread does at most ``max_requests_per_s`` requests in total: a flood
-  costs the loop thread a bounded share of the GIL;
+* all clients together get at most ``max_requests_per_s`` requests handled (a token
+  bucket): a flood costs the loop thread a bounded share of the GIL; each client's lines
+  are handled in order, the clients take turns;
 * a connection idle for ``client_timeout_s`` is closed; beyond ``max_clients`` a new
   connection gets one error line and is closed.
 
@@ -28,16 +27,15 @@ at the path with other permissions.
 """
 from __future__ import annotations
 
+import asyncio
 import errno
 import grp
 import json
 import os
-import selectors
 import socket
 import stat
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -46,7 +44,6 @@ from ewbd.errors import ConfigError
 
 __all__ = ["ControlServer", "ControlSocketError", "ServerStats"]
 
-_RECV = 65536
 _UNIX_PATH_MAX = 107
 
 
@@ -64,7 +61,7 @@ class ServerStats:
     dropped_long_line: int = 0
     dropped_backlog: int = 0
     dropped_idle: int = 0
-    throttled_rounds: int = 0  # rounds cut short by max_requests_per_s
+    throttled: int = 0  # requests that waited for the budget (max_requests_per_s)
     reply_timeouts: int = 0  # deferred replies not resolved within reply_timeout_s
 
 
@@ -76,27 +73,31 @@ def _dumps(obj: dict) -> bytes:
     return (json.dumps(obj, separators=(",", ":"), allow_nan=False, default=str) + "\n").encode()
 
 
-class _Client:
-    __slots__ = ("sock", "fd", "inbuf", "outbuf", "last_active", "closing", "events", "tail_error", "waiting")
+class _Budget:
+    """A token bucket: at most ``rate_per_s`` requests per second over all clients, bursts of ``burst``."""
 
-    def __init__(self, sock: socket.socket, now: float):
-        self.sock = sock
-        self.fd = sock.fileno()
-        self.inbuf = bytearray()
-        self.outbuf = bytearray()
-        self.last_active = now
-        self.closing = False  # no more reading: answer the complete lines, flush, then close
-        self.events = selectors.EVENT_READ
-        self.tail_error: bytes | None = None  # sent after the complete lines are answered
-        self.waiting: tuple[Future, float, object] | None = None  # (reply, deadline, request id)
+    def __init__(self, rate_per_s: float, burst: float):
+        self.rate, self.burst = rate_per_s, burst
+        self.tokens, self.t = burst, time.monotonic()
+
+    async def take(self, stats: "ServerStats") -> None:
+        while True:
+            now = time.monotonic()
+            self.tokens = min(self.burst, self.tokens + (now - self.t) * self.rate)
+            self.t = now
+            if self.tokens >= 1.0:
+                self.tokens -= 1.0
+                return
+            stats.throttled += 1
+            await asyncio.sleep((1.0 - self.tokens) / self.rate)
 
 
 class ControlServer:
     def __init__(self, path: str, handler: Callable[[dict], "dict | Future"], *, mode: int = 0o660,
-                 group: str | int | None = None,
-                 max_clients: int = 64, max_line_bytes: int = 65536, client_timeout_s: float = 10.0,
-                 max_reply_backlog_bytes: int = 1 << 20, max_requests_per_round: int = 32,
-                 max_requests_per_s: float = 20000.0, reply_timeout_s: float = 2.0):
+                 group: str | int | None = None, max_clients: int = 64, max_line_bytes: int = 65536,
+                 client_timeout_s: float = 10.0, max_reply_backlog_bytes: int = 1 << 20,
+                 max_requests_per_round: int = 32, max_requests_per_s: float = 20000.0,
+                 reply_timeout_s: float = 2.0):
         self.path = os.fspath(path)
         self.handler = handler
         self.mode = mode
@@ -105,19 +106,16 @@ class ControlServer:
         self.max_line_bytes = max_line_bytes
         self.client_timeout_s = client_timeout_s
         self.max_reply_backlog_bytes = max_reply_backlog_bytes
-        self.max_requests_per_round = max(1, max_requests_per_round)
         self.max_requests_per_s = max_requests_per_s
+        # bursts: a round's worth, or 10 ms of the rate
+        self._budget = _Budget(max_requests_per_s, max(float(max_requests_per_round), max_requests_per_s / 100))
         self.reply_timeout_s = reply_timeout_s
         self.stats = ServerStats()
-        self._waiting: dict[int, _Client] = {}  # clients with a deferred reply outstanding
-        self._sel: selectors.BaseSelector | None = None
-        self._lsock: socket.socket | None = None
-        self._wake_r: socket.socket | None = None
-        self._wake_w: socket.socket | None = None
-        self._clients: dict[int, _Client] = {}
-        self._pending: deque[_Client] = deque()  # clients with complete lines not yet handled
         self._thread: threading.Thread | None = None
-        self._stopping = threading.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop_evt: asyncio.Event | None = None
+        self._started = threading.Event()
+        self._clients: set[asyncio.Task] = set()
         self._inode: tuple[int, int] | None = None
         self.error: BaseException | None = None  # the server thread died of this (never expected)
 
@@ -217,30 +215,25 @@ class ControlServer:
     def start(self) -> "ControlServer":
         if self._thread is not None:
             raise RuntimeError("ControlServer already started")
-        self._lsock = self._create()
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
-        self._sel = selectors.DefaultSelector()
-        self._sel.register(self._lsock, selectors.EVENT_READ, None)
-        self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
-        self._thread = threading.Thread(target=self._serve, name="ewbd-control", daemon=True)
+        lsock = self._create()
+        self._thread = threading.Thread(target=self._serve, args=(lsock,), name="ewbd-control", daemon=True)
         self._thread.start()
+        self._started.wait(10.0)
+        if self.error is not None:
+            raise self.error
         return self
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stop serving, close every connection, remove the socket file (if it is still ours)."""
-        self._stopping.set()
-        if self._wake_w is not None:
+        loop, evt = self._loop, self._stop_evt
+        if loop is not None and evt is not None and not loop.is_closed():
             try:
-                self._wake_w.send(b"x")
-            except OSError:
-                pass
+                loop.call_soon_threadsafe(evt.set)
+            except RuntimeError:
+                pass  # the loop has just closed
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout)
         self._unlink()
-        if self._thread is None or not self._thread.is_alive():
-            self._cleanup()
 
     def __enter__(self) -> "ControlServer":
         return self.start()
@@ -259,222 +252,83 @@ class ControlServer:
             pass
         self._inode = None
 
-    def _cleanup(self) -> None:
-        for c in list(self._clients.values()):
-            self._close(c)
-        for s in (self._lsock, self._wake_r, self._wake_w):
-            if s is not None:
-                s.close()
-        self._lsock = self._wake_r = self._wake_w = None
-        if self._sel is not None:
-            self._sel.close()
-            self._sel = None
-
     # ---------------------------------------------------------------- the thread
-    def _serve(self) -> None:
+    def _serve(self, lsock: socket.socket) -> None:
         try:
-            self._loop()
+            asyncio.run(self._main(lsock))
         except BaseException as exc:  # noqa: BLE001  (kept for the daemon to report)
             self.error = exc
         finally:
-            self._stopping.set()
+            self._started.set()
 
-    def _loop(self) -> None:
-        sel = self._sel
-        budget = float(self.max_requests_per_round)
-        last_refill = time.monotonic()
-        last_sweep = last_refill
-        sweep_every = min(1.0, max(0.05, self.client_timeout_s / 4))
-        while not self._stopping.is_set():
-            now = time.monotonic()
-            if self.max_requests_per_s:
-                budget = min(budget + (now - last_refill) * self.max_requests_per_s,
-                             max(float(self.max_requests_per_round), self.max_requests_per_s / 100))
-            last_refill = now
-            if self._pending and budget >= 1:
-                timeout = 0.0
-            elif self._pending:  # throttled: wait for the budget to refill a little
-                timeout = max(0.0005, (1 - budget) / self.max_requests_per_s)
-            else:
-                timeout = sweep_every
-            if self._waiting:
-                timeout = min(timeout, 0.05)  # deferred replies: resolved ones are woken, timeouts polled
-            for key, events in sel.select(timeout):
-                if key.data == "wake":
-                    try:
-                        self._wake_r.recv(64)
-                    except OSError:
-                        pass
-                    continue
-                if key.data is None:
-                    self._accept()
-                    continue
-                c: _Client = key.data
-                if c.fd not in self._clients:
-                    continue
-                if events & selectors.EVENT_WRITE:
-                    self._flush(c)
-                if events & selectors.EVENT_READ and c.fd in self._clients and not c.closing:
-                    self._read(c)
-            if self._waiting:
-                self._collect_replies(time.monotonic())
-            # handle complete lines, a few per client per round (fair), within the rate budget
-            n = len(self._pending)
-            for _ in range(n):
-                if self.max_requests_per_s and budget < 1:
-                    self.stats.throttled_rounds += 1
-                    break
-                c = self._pending.popleft()
-                if c.fd not in self._clients or c.waiting is not None:
-                    continue  # (a waiting client is pended again when its reply is in)
-                done = self._handle_lines(c, int(min(self.max_requests_per_round, budget))
-                                          if self.max_requests_per_s else self.max_requests_per_round)
-                budget -= done
-                if c.fd in self._clients:
-                    if b"\n" in c.inbuf and c.waiting is None:
-                        self._pending.append(c)
-                    self._flush(c)
-            now = time.monotonic()
-            if now - last_sweep >= sweep_every:
-                last_sweep = now
-                for c in list(self._clients.values()):
-                    if now - c.last_active > self.client_timeout_s:
-                        self.stats.dropped_idle += 1
-                        self._close(c)
-        self._cleanup()
-
-    def _accept(self) -> None:
-        for _ in range(16):
-            try:
-                s, _ = self._lsock.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as exc:
-                if exc.errno in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM, errno.ECONNABORTED):
-                    return  # retried at the next readiness
-                raise
-            s.setblocking(False)
-            if len(self._clients) >= self.max_clients:
-                self.stats.rejected_full += 1
-                try:
-                    s.send(_dumps({"ok": False, "error": f"too many clients ({self.max_clients}); try again later"}))
-                except OSError:
-                    pass
-                s.close()
-                continue
-            c = _Client(s, time.monotonic())
-            self._clients[c.fd] = c
-            self._sel.register(s, selectors.EVENT_READ, c)
-            self.stats.accepted += 1
-
-    def _read(self, c: _Client) -> None:
+    async def _main(self, lsock: socket.socket) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop_evt = asyncio.Event()
+        # the limit: a line of max_line_bytes plus its newline
+        server = await asyncio.start_unix_server(self._client, sock=lsock, limit=self.max_line_bytes + 1)
+        self._started.set()
         try:
-            data = c.sock.recv(_RECV)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            self._close(c)
-            return
-        if not data:  # the client closed (or shut down its sending side): answer its lines, then close
-            c.closing = True
-            self._flush(c)
-            return
-        c.last_active = time.monotonic()
-        had_line = b"\n" in c.inbuf
-        c.inbuf += data
-        if not had_line and b"\n" in data:
-            self._pending.append(c)
-        # the unfinished last line must fit
-        last_nl = c.inbuf.rfind(b"\n")
-        if len(c.inbuf) - (last_nl + 1) > self.max_line_bytes:
-            # answer the complete lines before it, then the error, then close
-            self.stats.dropped_long_line += 1
-            del c.inbuf[last_nl + 1:]
-            c.tail_error = _dumps({"ok": False,
-                                   "error": f"request line longer than {self.max_line_bytes} bytes; closing"})
-            c.closing = True
-            if not c.inbuf:
-                c.outbuf += c.tail_error
-                c.tail_error = None
-        self._flush(c)  # (re)computes what to wait for: no reading while the input buffer is full
+            await self._stop_evt.wait()
+        finally:
+            server.close()
+            for t in list(self._clients):
+                t.cancel()
+            if self._clients:
+                await asyncio.gather(*self._clients, return_exceptions=True)
+            await server.wait_closed()
 
-    def _collect_replies(self, now: float) -> None:
-        for fd, c in list(self._waiting.items()):
-            fut, deadline, rid = c.waiting
-            if fut.done():
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        transport = writer.transport
+        if len(self._clients) >= self.max_clients:
+            self.stats.rejected_full += 1
+            writer.write(_dumps({"ok": False, "error": f"too many clients ({self.max_clients}); try again later"}))
+            await self._close(writer)
+            return
+        task = asyncio.current_task()
+        self._clients.add(task)
+        self.stats.accepted += 1
+        # replies are never awaited (drain): the backlog is checked after each one instead
+        transport.set_write_buffer_limits(high=self.max_reply_backlog_bytes + 1)
+        try:
+            while True:
                 try:
-                    rep = fut.result()
-                except Exception as exc:  # noqa: BLE001
-                    rep = {"ok": False, "error": f"internal error: {type(exc).__name__}: {str(exc)[:200]}"}
-            elif now >= deadline:
-                self.stats.reply_timeouts += 1
-                rep = {"ok": False, "error": f"the control loop did not answer within {self.reply_timeout_s:g} s"}
-            else:
-                continue
-            del self._waiting[fd]
-            c.waiting = None
-            if fd not in self._clients:
-                continue
-            c.outbuf += self._encode(rep, rid)
-            if b"\n" in c.inbuf:
-                self._pending.append(c)
-            if c.tail_error is not None and b"\n" not in c.inbuf:
-                c.outbuf += c.tail_error
-                c.tail_error = None
-            self._flush(c)
-
-    def _wake(self, _fut=None) -> None:
-        w = self._wake_w
-        if w is not None:
-            try:
-                w.send(b"r")
-            except OSError:
-                pass  # full (a wake-up is pending anyway) or closing
-
-    def _handle_lines(self, c: _Client, limit: int) -> int:
-        done = 0
-        buf = c.inbuf
-        start = 0
-        while done < limit and c.waiting is None:
-            nl = buf.find(b"\n", start)
-            if nl < 0:
-                break
-            line = bytes(buf[start:nl])
-            start = nl + 1
-            if len(line) > self.max_line_bytes:
-                c.outbuf += _dumps({"ok": False, "error": f"request line longer than {self.max_line_bytes} bytes"})
-                self.stats.dropped_long_line += 1
-                continue
-            line = line.strip()
-            done += 1
-            if not line:  # answered like any bad request: every line gets exactly one reply
-                self.stats.bad_requests += 1
-                c.outbuf += _dumps({"ok": False, "error": "empty request line (expected one JSON object per line)"})
-            else:
-                rep = self._reply(line)
-                if isinstance(rep, tuple):  # deferred: the rest of this client's lines wait for it
-                    c.waiting = (rep[0], time.monotonic() + self.reply_timeout_s, rep[1])
-                    self._waiting[c.fd] = c
-                    rep[0].add_done_callback(self._wake)
-                else:
-                    c.outbuf += rep
-            if len(c.outbuf) > self.max_reply_backlog_bytes:
-                break
-        del buf[:start]
-        if c.tail_error is not None and b"\n" not in buf and c.waiting is None:
-            c.outbuf += c.tail_error
-            c.tail_error = None
-        return done
+                    line = await asyncio.wait_for(reader.readuntil(b"\n"), self.client_timeout_s)
+                except asyncio.TimeoutError:
+                    self.stats.dropped_idle += 1
+                    break
+                except asyncio.IncompleteReadError:
+                    break  # the client closed: its complete lines are answered
+                except asyncio.LimitOverrunError:
+                    self.stats.dropped_long_line += 1
+                    writer.write(_dumps({"ok": False, "error": f"request line longer than "
+                                                               f"{self.max_line_bytes} bytes; closing"}))
+                    break
+                except (ConnectionError, OSError):
+                    break
+                writer.write(await self._reply(line.strip()))
+                if transport.get_write_buffer_size() > self.max_reply_backlog_bytes:
+                    self.stats.dropped_backlog += 1  # it sends but never reads
+                    transport.abort()
+                    return
+        except asyncio.CancelledError:
+            pass
+        finally:
+            self._clients.discard(task)
+            await self._close(writer)
 
     @staticmethod
-    def _encode(rep: dict, rid: object) -> bytes:
-        if not isinstance(rep, dict):
-            rep = {"ok": False, "error": f"internal error: handler returned {type(rep).__name__}, not a dict"}
-        if rid is not None and "id" not in rep and isinstance(rid, (str, int)) and not isinstance(rid, bool):
-            rep = {**rep, "id": rid}
-        return _dumps(rep)
+    async def _close(writer: asyncio.StreamWriter) -> None:
+        try:
+            writer.close()
+            await asyncio.wait_for(writer.wait_closed(), 1.0)
+        except (asyncio.TimeoutError, ConnectionError, OSError, asyncio.CancelledError):
+            writer.transport.abort()
 
-    def _reply(self, line: bytes) -> "bytes | tuple[Future, object]":
+    async def _reply(self, line: bytes) -> bytes:
+        """The reply line to one request line."""
+        if not line:  # answered like any bad request: every line gets exactly one reply
+            self.stats.bad_requests += 1
+            return _dumps({"ok": False, "error": "empty request line (expected one JSON object per line)"})
         try:
             req = json.loads(line, parse_constant=_reject_constant)
         except (ValueError, RecursionError) as exc:
@@ -484,67 +338,22 @@ class ControlServer:
         if not isinstance(req, dict):
             self.stats.bad_requests += 1
             return _dumps({"ok": False, "error": f"request must be a JSON object, got {type(req).__name__}"})
+        await self._budget.take(self.stats)
         self.stats.requests += 1
         rid = req.get("id")
         try:
             rep = self.handler(req)
             if isinstance(rep, Future):
-                return rep, rid
+                try:  # shielded: a late answer lands in the (then forgotten) future, not in the loop
+                    rep = await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(rep)), self.reply_timeout_s)
+                except asyncio.TimeoutError:
+                    self.stats.reply_timeouts += 1
+                    rep = {"ok": False, "error": f"the control loop did not answer within {self.reply_timeout_s:g} s"}
             if not isinstance(rep, dict):
                 raise TypeError(f"handler returned {type(rep).__name__}, not a dict")
-            if rid is not None and "id" not in rep and isinstance(rid, (str, int)):
-                rep = {**rep, "id": rid}
-            return _dumps(rep)
         except Exception as exc:  # noqa: BLE001  (never into the server loop)
             self.stats.handler_errors += 1
-            out = {"ok": False, "error": f"internal error: {type(exc).__name__}: {str(exc)[:200]}"}
-            if isinstance(rid, (str, int)) and not isinstance(rid, bool):
-                out["id"] = rid
-            return _dumps(out)
-
-    def _flush(self, c: _Client) -> None:
-        if c.outbuf:
-            try:
-                n = c.sock.send(c.outbuf)
-            except (BlockingIOError, InterruptedError):
-                n = 0
-            except OSError:  # EPIPE, ECONNRESET: gone
-                self._close(c)
-                return
-            if n:
-                del c.outbuf[:n]
-                c.last_active = time.monotonic()
-        if len(c.outbuf) > self.max_reply_backlog_bytes:
-            self.stats.dropped_backlog += 1
-            self._close(c)
-            return
-        if c.closing and not c.outbuf and b"\n" not in c.inbuf:
-            self._close(c)
-            return
-        # backpressure: stop reading while a buffer's worth of input waits to be handled (the kernel
-        # buffer fills and the client blocks); the selector never spins on data we do not read.
-        # A client that never reads keeps being read until its reply backlog is full: dropped above.
-        reading = not c.closing and len(c.inbuf) <= self.max_line_bytes
-        want = (selectors.EVENT_READ if reading else 0) | (selectors.EVENT_WRITE if c.outbuf else 0)
-        if want == 0:
-            if c.events:
-                self._sel.unregister(c.sock)
-                c.events = 0
-            return
-        if c.events == 0:
-            self._sel.register(c.sock, want, c)
-            c.events = want
-        elif want != c.events:
-            c.events = want
-            self._sel.modify(c.sock, want, c)
-
-    def _close(self, c: _Client) -> None:
-        if self._clients.pop(c.fd, None) is None:
-            return
-        self._waiting.pop(c.fd, None)
-        if c.events:
-            try:
-                self._sel.unregister(c.sock)
-            except (KeyError, ValueError):
-                pass
-        c.sock.close()
+            rep = {"ok": False, "error": f"internal error: {type(exc).__name__}: {str(exc)[:200]}"}
+        if isinstance(rid, (str, int)) and not isinstance(rid, bool) and "id" not in rep:
+            rep = {**rep, "id": rid}
+        return _dumps(rep)
