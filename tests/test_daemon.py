@@ -169,10 +169,11 @@ def test_mcap_round_trip_every_topic_and_field(fast_full_step):
     assert float(log.metadata["controller"]["bi0"]) == pytest.approx(6.06e-4 * 1e-3 / 2)
     assert "effective-config.yaml" in log.attachments
     assert any(e.name == "state" and "armed" in e.message for e in log.events)
-    import jsonschema
+    from ewbd.mcaplog.cdr import fixed_dtype
     for topic, (name, enc, data) in log.schemas.items():
-        assert enc == "jsonschema"
-        jsonschema.Draft7Validator.check_schema(json.loads(data))
+        assert enc == "ros2msg"
+        if topic != "/ewb/events":  # every periodic topic is a fixed CDR struct
+            assert fixed_dtype(data.decode()).names == tuple(TOPIC_FIELDS[topic])
 
 
 def test_report_command_and_plot(fast_full_step, tmp_path):
@@ -198,7 +199,7 @@ def test_foxglove_reader_opens_a_daemon_log(fast_full_step):
     for topic, fields in TOPIC_FIELDS.items():
         assert summary["topics"][topic]["count"] == 2101 + 1
         assert sorted(summary["topics"][topic]["fields"]) == sorted(fields)
-    assert summary["topics"]["/ewb/events"]["schema"] == "foxglove.Log"
+    assert summary["topics"]["/ewb/events"]["schema"] == "foxglove_msgs/msg/Log"
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])

@@ -20,10 +20,10 @@ test_parent_death_finalizes_file); not repeated here.
 """
 from __future__ import annotations
 
-import json
 import os
 import re
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -64,7 +64,7 @@ def _stream(path: Path):
                     topic = channels.get(rec.channel_id, "?")
                     counts[topic] = counts.get(topic, 0) + 1
                     if topic == "/ewb/loop":
-                        ticks.append(json.loads(rec.data)["tick"])
+                        ticks.append(struct.unpack_from("<q", rec.data, 4)[0])  # CDR: the header, then tick
                         times.append(rec.log_time)
                 elif isinstance(rec, Footer):
                     footer = True

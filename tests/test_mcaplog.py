@@ -1,17 +1,16 @@
 """Tests of ewbd.mcaplog: MCAP round trip, drop accounting, failures, crash tolerance."""
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
 import time
 from pathlib import Path
 
-import jsonschema
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -69,7 +68,7 @@ def test_round_trip(tmp_path, public_api_only):
     p = tmp_path / "run.mcap"
     n = 2345
     ticks = [make_tick(i) for i in range(n)]
-    # non-finite values are written as null
+    # non-finite values are logged as they are (IEEE floats in CDR)
     ticks[7] = ticks[7][:6] + (float("nan"),) + ticks[7][7:]
     ticks[8] = ticks[8][:9] + (float("inf"),) + ticks[8][10:]
     xw = TICK_FIELDS.index("x_w_m")
@@ -88,51 +87,54 @@ def test_round_trip(tmp_path, public_api_only):
     assert st.events_logged == 4
     assert st.bytes_written == p.stat().st_size
 
+    # the reference decoder (mcap-ros2-support, the ROS 2 one of the mcap project) message by message
+    from mcap_ros2.decoder import DecoderFactory
     by_topic: dict[str, list] = {}
     with open(p, "rb") as f:
-        r = make_reader(f)
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = r.get_summary()
         assert summary is not None and summary.statistics.message_count == 4 * n + 4
-        validators = {}
         for ch in summary.channels.values():
             sc = summary.schemas[ch.schema_id]
-            assert sc.encoding == "jsonschema" and ch.message_encoding == "json"
-            validators[ch.topic] = jsonschema.Draft202012Validator(json.loads(sc.data))
-        assert set(validators) == set(TOPIC_FIELDS) | {"/ewb/events"}
-        assert summary.schemas[[c for c in summary.channels.values() if c.topic == "/ewb/events"][0].schema_id].name == "foxglove.Log"
-        for sc, ch, msg in r.iter_messages():
-            d = json.loads(msg.data)
-            validators[ch.topic].validate(d)
-            by_topic.setdefault(ch.topic, []).append((msg, d))
+            assert sc.encoding == "ros2msg" and ch.message_encoding == "cdr"
+        topics = {c.topic for c in summary.channels.values()}
+        assert topics == set(TOPIC_FIELDS) | {"/ewb/events"}
+        assert summary.schemas[[c for c in summary.channels.values() if c.topic == "/ewb/events"][0].schema_id].name \
+            == "foxglove_msgs/msg/Log"
+        for sc, ch, msg, obj in r.iter_decoded_messages():
+            by_topic.setdefault(ch.topic, []).append((msg, obj))
         meta = {m.name: m.metadata for m in r.iter_metadata()}
         atts = {a.name: a.data for a in r.iter_attachments()}
     assert meta == {"config": {"kp": "0.01", "ki": "2"}, "versions": {"ewbd": "0.1.0"}}
     assert atts == {"config.yaml": b"kp: 0.01\n"}
     from ewbd.mcaplog.records import FIELD_INDEX
+    from ewbd.mcaplog.schemas import FIELD_TYPES
 
     for topic, fields in TOPIC_FIELDS.items():
         rows = by_topic[topic]
         assert len(rows) == n
-        for i, (msg, d) in enumerate(rows):
-            assert list(d.keys()) == fields
+        for i, (msg, obj) in enumerate(rows):
+            assert list(obj.__slots__) == fields
             t = ticks[i]
             assert msg.log_time == t[1]
             assert msg.publish_time == (t[2] if topic == "/ewb/telemetry" else t[1])
             for f in fields:
                 ref = t[FIELD_INDEX[f]]
-                v = d[f]
-                if isinstance(ref, float) and not math.isfinite(ref):
-                    assert v is None
-                elif isinstance(ref, bool):
+                v = getattr(obj, f)
+                if isinstance(ref, bool):
                     assert v is ref
                 elif isinstance(ref, int):
                     assert v == ref and isinstance(v, int)
+                elif FIELD_TYPES[f] == "float32":  # the loop's timing diagnostics
+                    assert v == float(np.float32(ref)) or (math.isnan(v) and math.isnan(ref))
+                elif math.isnan(ref):
+                    assert math.isnan(v)
                 else:
-                    assert v == pytest.approx(ref, rel=2e-15, abs=0.0)
+                    assert v == ref  # float64: the exact value, NaN and inf included
     ev = [d for _m, d in by_topic["/ewb/events"]]
-    assert ev[0]["message"] == 'tick 0 \u00e9 "quoted"' and ev[0]["level"] == 2
-    assert ev[0]["timestamp"] == {"sec": T0 // 10**9, "nsec": T0 % 10**9}
-    assert ev[-1]["level"] == 4 and ev[-1]["name"] == "fault"
+    assert ev[0].message == 'tick 0 \u00e9 "quoted"' and ev[0].level == 2
+    assert (ev[0].timestamp.sec, ev[0].timestamp.nanosec) == (T0 // 10**9, T0 % 10**9)
+    assert ev[-1].level == 4 and ev[-1].name == "fault"
 
     # our reader agrees
     data = read_log(p)
@@ -143,7 +145,8 @@ def test_round_trip(tmp_path, public_api_only):
     tel = data["/ewb/telemetry"]
     np.testing.assert_array_equal(tel.publish_time, [t[2] for t in ticks])
     np.testing.assert_array_equal(tel.log_time, loop.log_time)
-    assert math.isnan(tel["force_n"][7])
+    assert math.isnan(tel["force_n"][7]) and data["/ewb/control"]["voltage_cmd_v"][8] == math.inf
+    assert data["/ewb/plant"]["x_w_m"][9] == -math.inf
     assert data["/ewb/control"]["saturated"].dtype == bool
     assert len(data.events) == 4 and data.metadata["versions"]["ewbd"] == "0.1.0"
 
@@ -270,7 +273,7 @@ def test_sigkill_everything_leaves_readable_prefix(tmp_path):
         try:
             for rec in StreamReader(f).records:
                 if isinstance(rec, Message) and rec.channel_id == 3:  # /ewb/loop
-                    ticks.append(json.loads(rec.data)["tick"])
+                    ticks.append(struct.unpack_from("<q", rec.data, 4)[0])  # CDR: header, then tick
                     last_lt = max(last_lt, rec.log_time)
         except Exception:  # truncated tail
             pass

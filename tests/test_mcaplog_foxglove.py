@@ -1,4 +1,6 @@
-"""The log opens with @mcap/core (Foxglove's MCAP library): every channel decodes."""
+"""The log opens with @mcap/core (Foxglove's MCAP library) and every message decodes with
+Foxglove's ROS 2 decoder (@foxglove/rosmsg + @foxglove/rosmsg2-serialization) to the values
+our own reader gives."""
 from __future__ import annotations
 
 import json
@@ -7,7 +9,10 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from ewbd.mcaplog.reader import read_log
 
 from tests.test_mcaplog import TOPIC_FIELDS, logger, make_tick
 
@@ -51,5 +56,15 @@ def test_foxglove_reader_decodes_every_channel(tmp_path):
         assert topics[topic]["count"] == n
         assert topics[topic]["fields"] == fields
     assert topics["/ewb/events"]["count"] == 5
-    assert topics["/ewb/events"]["schema"] == "foxglove.Log"
+    assert topics["/ewb/events"]["schema"] == "foxglove_msgs/msg/Log"
+    assert topics["/ewb/events"]["last"]["message"] == "overrun at 4000"
     assert summary["messageCount"] == 4 * n + 5
+    # Foxglove's decoder gives the values ours does (sums of the finite values, count of the others)
+    data = read_log(p)
+    for topic in TOPIC_FIELDS:
+        for f, col in data[topic].fields.items():
+            finite = np.isfinite(col) if col.dtype.kind == "f" else np.ones(len(col), bool)
+            assert topics[topic]["sums"][f] == pytest.approx(float(np.sum(col[finite], dtype=np.float64)),
+                                                             rel=1e-12, abs=1e-6), (topic, f)
+            assert topics[topic]["nonFinite"].get(f, 0) == int(np.count_nonzero(~finite)), (topic, f)
+    assert topics["/ewb/telemetry"]["nonFinite"] == {"current_a": 1}  # the NaN of tick 10

@@ -13,9 +13,12 @@ import signal
 import time
 from typing import Any
 
+import numpy as np
+
 from . import _ring
-from ._encode import TickEncoder, log_event_json
-from .records import TICK_SIZE
+from ._encode import TickEncoder
+from .cdr import encode_log
+from .records import TICK_DTYPE, TICK_SIZE
 from .schemas import (
     EVENTS_TOPIC,
     LOG_SCHEMA,
@@ -28,6 +31,53 @@ from .schemas import (
 )
 
 LIBRARY = "ewbd.mcaplog"
+#: the tick fields `ewbd run` hands back in memory for its step table (ewbd.report.signals reads these)
+KEPT_FIELDS = ("log_time_ns", "sample_time_ns", "setpoint_n", "force_n", "voltage_cmd_v", "current_a", "saturated",
+               "encoder_angle_rad", "loop_state", "output_enabled", "lateness_us", "omega_m_radps")
+KEEP_TICKS_MAX = 600_000  # ~50 MB of columns; a longer run's step table is read back from its file
+
+
+WRITER_NICE = 10  # CFS weight ~1/10 of the loop's; see lower_priority
+
+
+def lower_priority() -> str | None:
+    """The writer never competes with the loop: nice WRITER_NICE (any user may lower its own).
+
+    At SCHED_OTHER a waking loop thread then preempts the writer at once, and at equal demand
+    the writer gets about a tenth of the CPU the loop gets -- far more than it needs (under 1 %
+    of a core at 1 kHz).  Not SCHED_IDLE: on a machine busy with other work an idle-class writer
+    can starve for seconds, its ring fills and ticks are dropped, and no chunk is flushed (a
+    killed run would lose more than its last 0.5 s)."""
+    try:
+        os.nice(max(0, WRITER_NICE - os.nice(0)))
+        return None
+    except OSError as exc:
+        return f"nice {WRITER_NICE} not applied ({exc})"
+
+
+class _KeptColumns:
+    """The columns of KEPT_FIELDS for every tick written, up to KEEP_TICKS_MAX (then none)."""
+
+    def __init__(self, enabled: bool):
+        self.parts: list[np.ndarray] | None = [] if enabled else None
+        self.n = 0
+        self.events: list[tuple[int, int, str, str]] = []
+
+    def add(self, blob) -> None:
+        if self.parts is None:
+            return
+        batch = np.frombuffer(blob, dtype=TICK_DTYPE)
+        self.n += len(batch)
+        if self.n > KEEP_TICKS_MAX:
+            self.parts = None
+            return
+        self.parts.append(batch[list(KEPT_FIELDS)].copy())
+
+    def result(self) -> dict | None:
+        if self.parts is None:
+            return None
+        rows = np.concatenate(self.parts) if self.parts else np.zeros(0, TICK_DTYPE[list(KEPT_FIELDS)])
+        return {"columns": {f: np.ascontiguousarray(rows[f]) for f in KEPT_FIELDS}, "events": self.events}
 
 
 class _FailingFile:
@@ -130,7 +180,7 @@ class _FastPath:
 def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    import numpy as np
+    priority_note = lower_priority()
     from mcap.writer import CompressionType, Writer
 
     hooks = cfg.get("test_hooks") or {}
@@ -183,7 +233,8 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
             ring.mv.release()
             mm.close()
         return
-    status_conn.send(("ready", {"fast_path": fast is not None}))
+    status_conn.send(("ready", {"fast_path": fast is not None, "priority": priority_note}))
+    kept = _KeptColumns(bool(cfg.get("keep_columns")))
 
     fd = doorbell_fd
     flush_interval = cfg["flush_interval_s"]
@@ -219,6 +270,7 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
             try:
                 if kind == _ring.KIND_TICKS:
                     enc = encoder.encode(payload)
+                    kept.add(payload)
                     if fast is not None:
                         fast.add(enc, np)
                     else:
@@ -233,7 +285,9 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
                     ticks_logged += enc.n_ticks
                 else:
                     t, level, name, msg = _ring.unpack_event(payload)
-                    w.add_message(ev_chan, t, log_event_json(t, level, name, msg), t)
+                    w.add_message(ev_chan, t, encode_log(t, level, name, msg), t)
+                    if kept.parts is not None:
+                        kept.events.append((t, level, name, msg))
                     events_logged += 1
                 dirty = True
             except Exception as e:  # noqa: BLE001
@@ -284,6 +338,7 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
                     "events_discarded": events_discarded,
                     "bytes_written": bytes_written,
                     "writer_error": error,
+                    "kept": kept.result() if error is None else None,
                 },
             )
         )

@@ -1,13 +1,68 @@
-"""Topics, fields and JSON schemas (``jsonschema`` encoding, which Foxglove decodes)."""
+"""Topics, fields and their encoding: ROS 2 CDR messages with ``ros2msg`` schemas.
+
+The log encoding is one decision for the whole product (the MCAP files, `ewbd report`, the
+Foxglove layout, a live view over foxglove-sdk's WebSocket server, replay): **ROS 2 CDR**
+(message encoding ``cdr``, schema encoding ``ros2msg``), both natively decoded by Foxglove.
+Why CDR and not protobuf (the other Foxglove-native binary encoding):
+
+* every periodic message here is a fixed set of numbers, and CDR lays such a message out as
+  a fixed C struct (each primitive aligned to its size, after a 4-byte encapsulation
+  header).  The writer encodes a whole batch as one numpy structured array and the reader
+  decodes a channel with one ``np.frombuffer``; protobuf's tags and varints would need a
+  per-field loop or generated code on both sides;
+* the schema is a few lines of readable text (shown by Foxglove, diffable, written by this
+  module) instead of a compiled FileDescriptorSet, and the decoders exist on both sides
+  without generated code (@foxglove/rosmsg2-serialization in Foxglove, ``mcap-ros2-support``
+  or :mod:`ewbd.mcaplog.cdr` in Python); foxglove-sdk's WebSocket server carries any
+  schema/message encoding pair, CDR included;
+* the size is the numbers themselves (no field names, no text), so full logging is about
+  0.2 kB per tick instead of the ~0.23 kB of zstd-compressed JSON, and the writer encodes
+  over 10x faster than JSON text.
+
+Field types: the physical values are ``float64`` (as the loop computes them: the step table
+of `ewbd run` and `ewbd report` agree to the bit); the loop's own timing diagnostics
+``lateness_us`` and ``compute_us`` are ``float32``, the precision the loop keeps them in for
+its summary; counters and codes are the smallest integers that hold them.  NaN and inf stay
+NaN and inf (CDR carries IEEE floats).  ``/ewb/events`` is ``foxglove_msgs/msg/Log``, which
+Foxglove's Log panel reads.
+"""
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
-from .records import BOOL_FIELDS, FIELD_INDEX, INT_FIELDS
+from .records import FIELD_INDEX
 
-SCHEMA_ENCODING = "jsonschema"
-MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "ros2msg"
+MESSAGE_ENCODING = "cdr"
+
+#: CDR type of every logged tick field (ros2msg primitive names)
+FIELD_TYPES: dict[str, str] = {
+    "current_a": "float64",
+    "encoder_counts": "int64",
+    "encoder_angle_rad": "float64",
+    "force_n": "float64",
+    "telemetry_alive_counter": "int8",
+    "setpoint_n": "float64",
+    "error_n": "float64",
+    "voltage_cmd_v": "float64",
+    "p_term_v": "float64",
+    "i_term_v": "float64",
+    "d_term_v": "float64",
+    "saturated": "bool",
+    "command_alive_counter": "int8",
+    "loop_state": "uint8",
+    "output_enabled": "bool",
+    "tick": "int64",
+    "lateness_us": "float32",
+    "compute_us": "float32",
+    "overruns": "int64",
+    "x_w_m": "float64",
+    "v_w_mps": "float64",
+    "theta_m_rad": "float64",
+    "omega_m_radps": "float64",
+    "i_m_a": "float64",
+    "clamp_force_n": "float64",
+}
 
 _UNITS = {
     "current_a": "motor current measured [A]",
@@ -51,24 +106,24 @@ class TopicSpec:
 
 
 TELEMETRY = TopicSpec(
-    "/ewb/telemetry", "ewb.Telemetry",
+    "/ewb/telemetry", "ewb_msgs/msg/Telemetry",
     ("current_a", "encoder_counts", "encoder_angle_rad", "force_n", "telemetry_alive_counter")
 )
 CONTROL = TopicSpec(
     "/ewb/control",
-    "ewb.Control",
+    "ewb_msgs/msg/Control",
     ("setpoint_n", "error_n", "voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated",
      "command_alive_counter", "loop_state", "output_enabled"),
 )
-LOOP = TopicSpec("/ewb/loop", "ewb.Loop", ("tick", "lateness_us", "compute_us", "overruns"))
+LOOP = TopicSpec("/ewb/loop", "ewb_msgs/msg/Loop", ("tick", "lateness_us", "compute_us", "overruns"))
 PLANT = TopicSpec(
     "/ewb/plant",
-    "ewb.Plant",
+    "ewb_msgs/msg/Plant",
     ("x_w_m", "v_w_mps", "theta_m_rad", "omega_m_radps", "i_m_a", "clamp_force_n"),
     plant_only=True,
 )
 EVENTS_TOPIC = "/ewb/events"
-LOG_SCHEMA_NAME = "foxglove.Log"
+LOG_SCHEMA_NAME = "foxglove_msgs/msg/Log"
 
 #: periodic topics in the order they are written for each tick
 TICK_TOPICS: tuple[TopicSpec, ...] = (TELEMETRY, CONTROL, LOOP, PLANT)
@@ -78,64 +133,26 @@ def topics_for(with_plant: bool) -> tuple[TopicSpec, ...]:
     return tuple(t for t in TICK_TOPICS if with_plant or not t.plant_only)
 
 
-def _field_schema(name: str) -> dict:
-    desc = _UNITS.get(name, name)
-    if name in INT_FIELDS:
-        return {"type": "integer", "description": desc}
-    if name in BOOL_FIELDS:
-        return {"type": "boolean", "description": desc}
-    # JSON cannot carry NaN/inf: the writer encodes a non-finite value as null.
-    return {"type": ["number", "null"], "description": desc + "; null = NaN or +-inf"}
+def topic_schema(spec: TopicSpec) -> str:
+    """The ros2msg definition of a periodic topic (one ``type name  # meaning`` line per field)."""
+    return "".join(f"{FIELD_TYPES[f]} {f}  # {_UNITS.get(f, f)}\n" for f in spec.fields)
 
 
-def topic_schema(spec: TopicSpec) -> dict:
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": spec.schema_name,
-        "type": "object",
-        "properties": {f: _field_schema(f) for f in spec.fields},
-        "required": list(spec.fields),
-        "additionalProperties": False,
-    }
+# foxglove_msgs/msg/Log as foxglove-sdk publishes it for ROS 2, with its one dependency.
+LOG_SCHEMA = """\
+# A log message
+builtin_interfaces/Time timestamp  # Timestamp of log message
+uint8 level  # Log level: 0 unknown, 1 debug, 2 info, 3 warning, 4 error, 5 fatal
+string message  # Log message
+string name  # Process or node name
+string file  # Filename
+uint32 line  # Line number in the file
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
 
 
-# Same content as foxglove-sdk schemas/jsonschema/Log.json.
-LOG_SCHEMA: dict = {
-    "title": "foxglove.Log",
-    "description": "A log message",
-    "$comment": "Generated by https://github.com/foxglove/foxglove-sdk",
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "title": "time",
-            "properties": {
-                "sec": {"type": "integer", "minimum": 0},
-                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-            },
-            "description": "Timestamp of log message",
-        },
-        "level": {
-            "title": "foxglove.LogLevel",
-            "description": "Log level",
-            "oneOf": [
-                {"title": "UNKNOWN", "const": 0},
-                {"title": "DEBUG", "const": 1},
-                {"title": "INFO", "const": 2},
-                {"title": "WARNING", "const": 3},
-                {"title": "ERROR", "const": 4},
-                {"title": "FATAL", "const": 5},
-            ],
-        },
-        "message": {"type": "string", "description": "Log message"},
-        "name": {"type": "string", "description": "Process or node name"},
-        "file": {"type": "string", "description": "Filename"},
-        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
-    },
-}
-
-LOG_LEVELS = {"DEBUG": 1, "INFO": 2, "WARNING": 3, "ERROR": 4, "FATAL": 5}
-
-
-def schema_bytes(schema: dict) -> bytes:
-    return json.dumps(schema, separators=(",", ":")).encode()
+def schema_bytes(schema: str) -> bytes:
+    return schema.encode()

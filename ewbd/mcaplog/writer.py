@@ -40,6 +40,9 @@ class LoggerStats:
     bytes_written: int = 0
     writer_error: str | None = None
     fast_path: bool = False
+    #: with ``keep_columns``: what the file holds for the step table (a LogData of the ticks
+    #: and events written; None if the run was too long to keep or the writer failed)
+    log: object | None = None
 
 
 def check_log_path(path: Path, *, overwrite: bool = True) -> None:
@@ -71,6 +74,7 @@ class McapLogger:
         flush_interval_s: float = 0.5,
         chunk_size: int = 1024 * 1024,
         _test_hooks: dict | None = None,
+        keep_columns: bool = False,
         _public_api_only: bool = False,
     ):
         if batch_ticks < 1 or max_queued_batches < 1:
@@ -88,6 +92,7 @@ class McapLogger:
         self.chunk_size = chunk_size
         self._hooks = dict(_test_hooks or {})
         self._public_api_only = _public_api_only
+        self.keep_columns = keep_columns  # the writer hands back what it wrote (`ewbd run`'s step table)
         self.slot_size = max(8 + batch_ticks * TICK_SIZE, 8192)
         self._buf = bytearray(batch_ticks * TICK_SIZE)
         self._polls = 0
@@ -163,6 +168,7 @@ class McapLogger:
             "chunk_size": self.chunk_size,
             "test_hooks": self._hooks,
             "public_api_only": self._public_api_only,
+            "keep_columns": self.keep_columns,
             "doorbell_fd": db_r,
             "status_fd": st_w,
         }
@@ -338,8 +344,15 @@ class McapLogger:
             bytes_written=done.get("bytes_written", 0),
             writer_error=self._error,
             fast_path=self.fast_path,
+            log=self._kept_log(done.get("kept")),
         )
         return self._stats
+
+    def _kept_log(self, kept: dict | None):
+        if kept is None or self._error is not None:
+            return None
+        from .reader import log_from_columns
+        return log_from_columns(kept["columns"], kept["events"], self.metadata, self.attachments, self.with_plant)
 
     def _atexit_close(self) -> None:
         if self._started and self._stats is None:
