@@ -341,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from ewbd import tune
     tune.add_parsers(sub)  # `ewbd tune` and `ewbd robustness`
+    from ewbd import identify
+    identify.add_parsers(sub)  # `ewbd identify` and `ewbd motor-curve`
     return parser
 
 

@@ -232,7 +232,7 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         raise
     sink = NullSink()
     try:
-        pid = PID(config.controller, config.dt_s)
+        pid = profile.make_controller(config)  # the PID, or an experiment's voltage programme
         if opts.log_path is not None:
             sink = new_logger(opts.log_path, config, raw_config, pid, driver, blocking=opts.fast,
                               config_file=opts.config_file,

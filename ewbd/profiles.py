@@ -45,6 +45,12 @@ class Profile:
     def peak_n(self) -> float:
         return max(abs(v) for v in self.values_n)
 
+    def make_controller(self, config):
+        """The controller that runs this profile: the force PID (an identification experiment
+        brings its own, ewbd/experiments.py)."""
+        from ewbd.controller import PID
+        return PID(config.controller, config.dt_s)
+
 
 def step(force_n: float, at_s: float = STEP_DEFAULT_T_S) -> Profile:
     return Profile(f"step:{force_n:g}@{at_s:g}", (0.0, at_s, at_s, at_s + STEP_TAIL_S), (0.0, 0.0, force_n, force_n))
@@ -81,7 +87,10 @@ def table_from_data(data: object, name: str) -> Profile:
 
 
 def parse_profile(spec: str) -> Profile:
-    """``step:FORCE_N[@T_S]``, ``programme``, or the path of a YAML table."""
+    """``step:FORCE_N[@T_S]``, ``programme``, ``ident-*`` (ewbd/experiments.py), or the path of a YAML table."""
+    if spec.startswith("ident-"):
+        from ewbd.experiments import parse_experiment
+        return parse_experiment(spec)
     m = _STEP.match(spec.strip())
     if spec.startswith("step:"):
         try:

@@ -1,0 +1,272 @@
+"""Identification experiments: open-loop voltage programmes run by the daemon's own loop.
+
+``ident-steps``, ``ident-prbs`` and ``ident-ramp`` are profiles (``--profile ident-prbs``,
+``--profile ident-steps:amplitude_v=2,step_s=0.05``) that drive the motor on voltage with
+the force controller bypassed, while everything else of the loop stays as it is: arming,
+the safety layer (force, current, speed and travel limits, plausibility, bus checks: an
+experiment that would drive the wedge past ``safety.min/max_travel_rad`` ends in the safe
+state like any run), the exit's safe-state record and the MCAP log.
+
+The seam (why it is built this way). The loop's control cycle calls, every armed tick,
+``setpoint_at(run_time)`` and then ``controller.update(r, y)`` (``ControlCycle.update``);
+the runner starts the programme (a ``Profile``) when it arms and resets the controller at
+the same tick. A profile makes the controller that runs it (``Profile.make_controller``:
+the PID for every force profile). An experiment is a force profile of 0 N for its length
+(so ``setpoint_n`` logs 0 and the service's force bounds hold trivially) whose ``value(t)``
+notes the programme time ``t`` (time since arming, skipped periods included, so the
+programme keeps to the clock even across overruns), and its controller, a
+``VoltageProgramme``, returns the voltage of the programme at that noted time. It has the
+PID's interface (``update``, ``reset``, ``p_term_v``/``i_term_v``/``d_term_v``,
+``saturated``, ``voltage_cmd_v``, ``coefficients``), so neither the cycle nor the runner
+knows the difference, and no branch in them was needed. The P/I/D terms are logged as 0:
+``ewbd identify`` uses that (and the profile name in the metadata) to tell an open-loop
+experiment from a closed-loop run.
+
+Keeping the rig safe. All three are zero-mean (each level is a +,-,-,+ doublet pair, the
+PRBS is Manchester-coded, the ramp is a symmetric triangle) and end on 0 V for
+``tail_s``, so the motor returns near its start instead of running off. The motor
+experiments keep the wedge off the disc (motor and screw only: the gap is about 61 rad of
+motor angle, crossed in about 83 ms at no-load speed); before the loop starts the
+programme is simulated on the configured model (the plant of ``sim_backend``, in free
+motion) and refused (``ConfigError``, exit 2) when the predicted motor angle would come
+within ``CONTACT_MARGIN_RAD`` of pad contact, or when the configured model has no gap
+(``plant.air_gap_enabled: false``: the pad rests on the disc, there is no free travel to
+identify the motor in). The configured travel (``safety.min/max_travel_rad``) is the
+safety layer's at run time, as for every run: past it the loop faults into the safe state.
+
+Documented limits: |amplitude| <= the controller's output limits and <= ``MAX_AMPLITUDE_V``;
+duration <= ``MAX_DURATION_S``; clock and step periods >= 2 loop periods (checked when the
+controller is made, against ``loop.rate_hz``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from ewbd.errors import ConfigError, ProfileError
+from ewbd.profiles import Profile
+from sim_backend.table import piecewise_linear
+
+EXPERIMENTS = ("ident-steps", "ident-prbs", "ident-ramp")
+MAX_AMPLITUDE_V = 12.0
+MAX_DURATION_S = 60.0
+#: the predicted motor angle must stay this far short of pad contact (and inside the min travel)
+CONTACT_MARGIN_RAD = 10.0
+
+# (key, default) per experiment; every value a float (seed an integer)
+_DEFAULTS: dict[str, dict[str, float]] = {
+    # levels amplitude_v * (1/3, 2/3, 1), each as +L, -L, -L, +L for step_s, then step_s at 0 V
+    "ident-steps": {"amplitude_v": 6.0, "step_s": 0.08, "duration_s": 6.0, "tail_s": 0.5},
+    # Manchester-coded maximum-length sequence: bit 1 -> (+a, -a), bit 0 -> (-a, +a), each clock_s
+    "ident-prbs": {"amplitude_v": 6.0, "clock_s": 0.04, "duration_s": 6.0, "tail_s": 0.5, "seed": 1.0},
+    # triangle 0 -> +a -> 0 -> -a -> 0, each leg ramp_s: quasi-static speed, for the friction
+    "ident-ramp": {"amplitude_v": 1.0, "ramp_s": 0.5, "duration_s": 4.5, "tail_s": 0.5},
+}
+
+
+class _Noted:
+    """The programme time noted by the profile side, read by the controller side."""
+
+    __slots__ = ("t_s",)
+
+    def __init__(self) -> None:
+        self.t_s = 0.0
+
+
+@dataclass(frozen=True)
+class Experiment(Profile):
+    """An open-loop voltage programme as a profile: force setpoint 0 N, voltage over time."""
+
+    kind: str = ""
+    settings: tuple[tuple[str, float], ...] = ()
+    voltage_times_s: tuple[float, ...] = ()
+    voltage_values_v: tuple[float, ...] = ()
+    off_disc: bool = True  # the motor experiments: the wedge must stay off the disc
+    noted: _Noted = field(default_factory=_Noted, compare=False, repr=False)
+
+    def value(self, t_s: float) -> float:
+        self.noted.t_s = t_s  # the cycle asks for the setpoint first, then runs the controller
+        return 0.0
+
+    def voltage_at(self, t_s: float) -> float:
+        return piecewise_linear(self.voltage_times_s, self.voltage_values_v, t_s)
+
+    @property
+    def amplitude_v(self) -> float:
+        return max(abs(v) for v in self.voltage_values_v)
+
+    def make_controller(self, config) -> "VoltageProgramme":
+        check_experiment(self, config)
+        return VoltageProgramme(self, config.controller.output_min_v, config.controller.output_max_v)
+
+
+class VoltageProgramme:
+    """The controller of an experiment: the programme's voltage at the noted time, limited.
+
+    Same interface as ``ewbd.controller.PID`` (what ControlCycle and the runner use)."""
+
+    def __init__(self, experiment: Experiment, output_min_v: float, output_max_v: float):
+        self.experiment = experiment
+        self.output_min_v, self.output_max_v = output_min_v, output_max_v
+        self.reset()
+
+    def reset(self) -> None:
+        self.p_term_v = self.i_term_v = self.d_term_v = 0.0  # no feedback: logged as 0 (open loop)
+        self.voltage_cmd_v = 0.0
+        self.saturated = False
+
+    def update(self, setpoint_n: float, measurement_n: float) -> float:
+        u = self.experiment.voltage_at(self.experiment.noted.t_s)
+        lim = min(max(u, self.output_min_v), self.output_max_v)
+        self.saturated = lim != u
+        self.voltage_cmd_v = lim
+        return lim
+
+    def coefficients(self) -> dict[str, float | str]:
+        """What the log's ``controller`` metadata records: the programme, not gains."""
+        return {"open_loop": "voltage programme", "experiment": self.experiment.kind,
+                **{k: v for k, v in self.experiment.settings}}
+
+
+def _lfsr_bits(n: int, seed: int) -> list[int]:
+    """A maximum-length sequence (Fibonacci LFSR, taps of x^9 + x^5 + 1, period 511), rotated by seed."""
+    state = 0x1FF
+    bits = []
+    for _ in range(511):
+        bits.append(state & 1)
+        fb = ((state >> 0) ^ (state >> 4)) & 1
+        state = (state >> 1) | (fb << 8)
+    r = seed % 511
+    seq = bits[r:] + bits[:r]
+    return [seq[i % 511] for i in range(n)]
+
+
+def _pieces(levels: list[float], period_s: float) -> tuple[list[float], list[float]]:
+    """Piecewise-constant levels, each for ``period_s``, as a table with jumps."""
+    times, values = [], []
+    for i, v in enumerate(levels):
+        times += [i * period_s, (i + 1) * period_s]
+        values += [v, v]
+    return times, values
+
+
+def build(kind: str, settings: dict[str, float]) -> Experiment:
+    """The experiment ``kind`` with ``settings`` (validated; ``ProfileError`` naming the key)."""
+    s = dict(_DEFAULTS[kind])
+    for k, v in settings.items():
+        if k not in s:
+            raise ProfileError(f"profile {kind}: unknown setting {k!r} (allowed: {', '.join(s)})")
+        s[k] = v
+    a, dur, tail = s["amplitude_v"], s["duration_s"], s["tail_s"]
+    if not 0 < a <= MAX_AMPLITUDE_V:
+        raise ProfileError(f"profile {kind}: amplitude_v {a:g} must be in (0, {MAX_AMPLITUDE_V:g}] V")
+    if not 0 < dur <= MAX_DURATION_S:
+        raise ProfileError(f"profile {kind}: duration_s {dur:g} must be in (0, {MAX_DURATION_S:g}] s")
+    if not 0 <= tail < dur:
+        raise ProfileError(f"profile {kind}: tail_s {tail:g} must be in [0, duration_s)")
+    active = dur - tail
+    if kind == "ident-steps":
+        T = s["step_s"]
+        if not T > 0:
+            raise ProfileError(f"profile {kind}: step_s must be > 0")
+        levels: list[float] = []
+        fracs = (1 / 3, 2 / 3, 1.0)
+        i = 0
+        while (len(levels) + 5) * T <= active + 1e-9:
+            L = a * fracs[i % 3]
+            levels += [L, -L, -L, L, 0.0]
+            i += 1
+        if not levels:
+            raise ProfileError(f"profile {kind}: duration_s - tail_s must hold at least one doublet pair (5 step_s)")
+        times, values = _pieces(levels, T)
+    elif kind == "ident-prbs":
+        T = s["clock_s"]
+        if not T > 0:
+            raise ProfileError(f"profile {kind}: clock_s must be > 0")
+        n_bits = int(active / (2 * T) + 1e-9)
+        if n_bits < 8:
+            raise ProfileError(f"profile {kind}: duration_s - tail_s holds only {n_bits} bits of 2 clock_s (need 8)")
+        levels = []
+        for b in _lfsr_bits(n_bits, int(s["seed"])):
+            levels += [a, -a] if b else [-a, a]
+        times, values = _pieces(levels, T)
+    else:
+        T = s["ramp_s"]
+        if not T > 0:
+            raise ProfileError(f"profile {kind}: ramp_s must be > 0")
+        n = int(active / (4 * T) + 1e-9)
+        if n < 1:
+            raise ProfileError(f"profile {kind}: duration_s - tail_s must hold one triangle (4 ramp_s)")
+        times, values = [], []
+        for j in range(n):
+            t0 = 4 * T * j
+            times += [t0, t0 + T, t0 + 2 * T, t0 + 3 * T]
+            values += [0.0, a, 0.0, -a]
+        times.append(4 * T * n)
+        values.append(0.0)
+    # the tail: 0 V until the end
+    times += [times[-1], dur]
+    values += [0.0, 0.0]
+    name = kind + ("" if not settings else ":" + ",".join(f"{k}={v:g}" for k, v in settings.items()))
+    return Experiment(name, (0.0, dur), (0.0, 0.0), kind=kind, settings=tuple(s.items()),
+                      voltage_times_s=tuple(times), voltage_values_v=tuple(values))
+
+
+def parse_experiment(spec: str) -> Experiment:
+    """``ident-steps|ident-prbs|ident-ramp[:KEY=VALUE,...]``."""
+    kind, _, rest = spec.strip().partition(":")
+    if kind not in EXPERIMENTS:
+        raise ProfileError(f"profile {spec!r}: unknown experiment (available: {', '.join(EXPERIMENTS)})")
+    settings: dict[str, float] = {}
+    for item in filter(None, rest.split(",")):
+        k, eq, v = item.partition("=")
+        try:
+            if not eq:
+                raise ValueError
+            settings[k.strip()] = float(v)
+        except ValueError:
+            raise ProfileError(f"profile {spec!r}: expected {kind}[:KEY=VALUE,...], e.g. "
+                               f"{kind}:amplitude_v=2 (keys: {', '.join(_DEFAULTS[kind])})") from None
+        if not math.isfinite(settings[k.strip()]):
+            raise ProfileError(f"profile {spec!r}: {k.strip()} must be a finite number")
+    return build(kind, settings)
+
+
+def predicted_angle_range_rad(exp: Experiment, config) -> tuple[float, float]:
+    """Motor angle range (from rest) of the programme on the configured model, off the disc."""
+    from sim_backend.model import continuous_model, zoh
+    dt = config.dt_s
+    ad, bd = zoh(continuous_model(config.plant, in_contact=False), dt)
+    x = [0.0] * 5
+    lo = hi = 0.0
+    n = int(exp.duration_s / dt + 1e-9) + 1
+    for k in range(n):
+        u = min(max(exp.voltage_at(k * dt), config.controller.output_min_v), config.controller.output_max_v)
+        x = list(ad @ x + bd[:, 0] * u)
+        lo, hi = min(lo, x[2]), max(hi, x[2])
+    return lo, hi
+
+
+def check_experiment(exp: Experiment, config) -> None:
+    """Refuse (ConfigError) an experiment the configured rig cannot run safely; see the module doc."""
+    from sim_backend.model import contact_motor_angle_rad
+    dt = config.dt_s
+    for k, v in exp.settings:
+        if k in ("step_s", "clock_s", "ramp_s") and v < 2 * dt - 1e-12:
+            raise ConfigError(f"profile {exp.name}: {k} {v:g} s is shorter than 2 loop periods at "
+                              f"loop.rate_hz {config.loop.rate_hz:g}")
+    c = config.controller
+    if exp.amplitude_v > min(c.output_max_v, -c.output_min_v) + 1e-12:
+        raise ConfigError(f"profile {exp.name}: amplitude {exp.amplitude_v:g} V beyond the output limits "
+                          f"[{c.output_min_v:g}, {c.output_max_v:g}] V (controller.output_min_v/max_v)")
+    if not exp.off_disc:
+        return
+    if not config.plant.air_gap_enabled:
+        raise ConfigError(f"profile {exp.name} keeps the wedge off the disc (motor and screw only), but the "
+                          "configured model has the pad on the disc at rest: set plant.air_gap_enabled: true")
+    lo, hi = predicted_angle_range_rad(exp, config)
+    top = contact_motor_angle_rad(config.plant) - CONTACT_MARGIN_RAD
+    if hi > top:
+        raise ConfigError(f"profile {exp.name}: the model predicts the motor angle up to {hi:.1f} rad, beyond "
+                          f"{top:.1f} rad (pad contact less {CONTACT_MARGIN_RAD:g} rad): the wedge would reach the "
+                          "disc; lower amplitude_v or the step/clock/ramp time")

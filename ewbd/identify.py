@@ -1,0 +1,552 @@
+"""`ewbd identify`: the motor (and, in contact, the stiffness) from a logged open-loop experiment.
+
+Data: the applied voltage (``/ewb/control.voltage_cmd_v``, held over each period), the
+measured current and encoder angle (``/ewb/telemetry``), and for ``--model full`` the
+load-cell force, over the armed part of an ``ident-*`` experiment (ewbd/experiments.py),
+read with the project's one log reader (``ewbd.report.load``).
+
+Model (``--model motor``): the DC motor with the wedge off the disc,
+
+    L_m di/dt = V - R_m i - K_e w,     dw/dt = k i - d w,     dtheta/dt = w,
+
+with k = K_t/J_m and d = D_m/J_m. This is the reference plant with the calliper off and
+the screw spring rigid; the wedge mass it drops, reflected to the motor shaft
+(M_w (tan^2 alpha + 1) a3^2 cos^2 beta / eta), is about 3e-6 of J_m. Without a torque
+measurement only K_t/J_m and D_m/J_m are observable; K_t = K_e (an ideal motor in SI
+units; the reference's 0.0156 and 0.0158 differ by 1.3 %) is the stated assumption that
+gives J_m and D_m. ``--model full`` (the pad on the disc, no air gap, in contact from rest)
+adds the load: the screw and calliper act on the shaft as a torsion spring k_theta, and
+the force follows the angle statically, F = g theta (the screw mode, ~8 kHz, is far above
+any loop rate: it is not observable, so K_a and D_a are named not identifiable). g gives
+the calliper stiffness (geometry known), k_theta then the screw efficiency at the
+configured mu (assumption).
+
+Method: output-error least squares on the exactly discretized model (zero-order hold via
+the matrix exponential, with a fitted input delay tau that covers the bus's transport and
+the firmware's sampling, split into two held inputs per period), fitted with
+``scipy.optimize.least_squares`` (trust-region reflective) on log-parameters (positivity,
+and a scale-free Jacobian), started from the shipped reference values (never the log's own
+config, which on the model is the truth). Output error rather than equation error because
+the measured current and angle carry noise and quantization: equation error regresses
+on them (and on their derivatives) and is biased by that noise; output error simulates
+from the known input, so noise enters only the residual. Residuals of current and angle
+are weighted by their own residual RMS (re-estimated once: approximately maximum
+likelihood for Gaussian noise). Standard errors: the Gauss-Newton covariance
+s^2 (J^T J)^-1 at the optimum, propagated to the config keys by the delta method. A
+parameter whose relative standard error exceeds ``IDENTIFIABLE_REL_STDERR`` (or that ran
+to its bound) is reported in ``not_identifiable``, without a number. The fit uses the first
+``FIT_FRACTION`` of the record; the variance accounted for (VAF) is computed on the rest,
+simulated on from the fitted segment's state, for current and for speed (the
+differentiated encoder); ``vaf_pct`` is the smaller of the two.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ewbd.errors import EwbdError, LogPathError
+
+FIT_FRACTION = 0.7
+IDENTIFIABLE_REL_STDERR = 0.25
+MIN_SAMPLES = 200
+MIN_ACTIVE_S = 1.0
+MIN_VOLTAGE_STD_V = 0.05
+MAX_FREE_FORCE_N = 200.0  # above this the load cell says the pad touched the disc
+
+KEYS = {
+    "R_m": "plant.motor_resistance_ohm", "L_m": "plant.motor_inductance_h",
+    "K_e": "plant.motor_back_emf_v_s_per_rad", "K_t": "plant.motor_torque_constant_nm_per_a",
+    "J_m": "plant.motor_inertia_kg_m2", "D_m": "plant.motor_friction_nm_s_per_rad",
+    "K_cal": "plant.caliper_stiffness_n_per_m", "eta": "plant.screw_efficiency",
+    "K_a": "plant.screw_stiffness_n_per_m", "D_a": "plant.screw_damping_n_s_per_m",
+}
+
+
+class IdentifyError(EwbdError):
+    """The log cannot support the identification (missing channels, too short, no excitation...)."""
+
+    exit_code = 2
+
+
+@dataclass
+class Record:
+    """The experiment on the uniform tick grid: u held per tick, measurements where a tick ran."""
+
+    dt_s: float
+    t_s: np.ndarray
+    u_v: np.ndarray
+    i_a: np.ndarray        # NaN where the tick was skipped
+    theta_rad: np.ndarray
+    force_n: np.ndarray
+    profile: str
+    backend: str
+
+
+def _meta_config(log) -> dict:
+    import yaml
+    text = log.metadata.get("config", {}).get("yaml")
+    try:
+        return yaml.safe_load(text) if text else {}
+    except yaml.YAMLError:
+        return {}
+
+
+def extract(log, path: str, model: str) -> Record:
+    """The armed experiment of ``log`` as a Record, or IdentifyError naming what is missing."""
+    need = {"/ewb/control": ["voltage_cmd_v", "loop_state"], "/ewb/telemetry": ["current_a", "encoder_angle_rad"],
+            "/ewb/loop": ["tick"]}
+    if model == "full":
+        need["/ewb/telemetry"].append("force_n")
+    missing = [f"{t}.{f}" for t, fs in need.items() for f in fs
+               if t not in log.topics or f not in log.topics[t].fields]
+    if missing:
+        raise IdentifyError(f"log {path}: missing channels {', '.join(missing)} (identify needs the voltage "
+                            "command, current and encoder angle" + (" and force" if model == "full" else "") + ")")
+    ctl, tel, lp = log["/ewb/control"], log["/ewb/telemetry"], log["/ewb/loop"]
+    n = min(len(ctl), len(tel), len(lp))
+    meta = log.metadata.get("config", {})
+    profile, backend = meta.get("profile", "?"), meta.get("backend", "?")
+    cfg = _meta_config(log)
+    rate = float(cfg.get("loop", {}).get("rate_hz", 0) or 0)
+    armed = np.asarray(ctl["loop_state"][:n]) == 1
+    if "output_enabled" in ctl.fields:
+        armed &= np.asarray(ctl["output_enabled"][:n], dtype=bool)
+    terms = sum(np.abs(np.asarray(ctl[f][:n], dtype=float)) for f in ("p_term_v", "i_term_v", "d_term_v")
+                if f in ctl.fields)
+    if not profile.startswith("ident-") or (np.ndim(terms) and np.nanmax(np.where(armed, terms, 0.0)) > 0):
+        raise IdentifyError(f"log {path}: recorded in closed loop (profile {profile}); identify needs an open-loop "
+                            "experiment (ewbd run --profile ident-prbs|ident-steps|ident-ramp)")
+    idx = np.flatnonzero(armed)
+    if len(idx) == 0:
+        raise IdentifyError(f"log {path}: the loop never armed: no experiment in it")
+    # the first contiguous armed stretch (a fault ends it)
+    breaks = np.flatnonzero(np.diff(idx) != 1)
+    idx = idx[: breaks[0] + 1] if len(breaks) else idx
+    ticks = np.asarray(lp["tick"][:n])[idx]
+    if rate <= 0:
+        raise IdentifyError(f"log {path}: no loop.rate_hz in the config metadata")
+    dt = 1.0 / rate
+    k0 = int(ticks[0])
+    m = int(ticks[-1]) - k0 + 1
+    if len(idx) < MIN_SAMPLES or m * dt < MIN_ACTIVE_S:
+        raise IdentifyError(f"log {path}: too short: {len(idx)} armed samples over {m * dt:.2f} s "
+                            f"(need >= {MIN_SAMPLES} samples and >= {MIN_ACTIVE_S:g} s of experiment)")
+    pos = ticks - k0
+    u = np.full(m, np.nan)
+    u[pos] = np.asarray(ctl["voltage_cmd_v"][:n], dtype=float)[idx]
+    for k in range(1, m):  # a skipped tick: the driver held the last command
+        if np.isnan(u[k]):
+            u[k] = u[k - 1]
+    def col(topic, f):
+        out = np.full(m, np.nan)
+        if f in log[topic].fields:
+            out[pos] = np.asarray(log[topic][f][:n], dtype=float)[idx]
+        return out
+    rec = Record(dt, np.arange(m) * dt, u, col("/ewb/telemetry", "current_a"),
+                 col("/ewb/telemetry", "encoder_angle_rad"), col("/ewb/telemetry", "force_n"), profile, backend)
+    if np.std(u) < MIN_VOLTAGE_STD_V:
+        raise IdentifyError(f"log {path}: no excitation: the voltage is constant at {np.mean(u):.3g} V "
+                            f"(std {np.std(u):.2g} V < {MIN_VOLTAGE_STD_V:g} V)")
+    for name, arr in (("current_a", rec.i_a), ("encoder_angle_rad", rec.theta_rad)):
+        if np.all(np.isnan(arr)) or np.nanstd(arr) == 0:
+            raise IdentifyError(f"log {path}: /ewb/telemetry.{name} never changes: no response to identify from")
+    fmax = np.nanmax(np.abs(rec.force_n)) if not np.all(np.isnan(rec.force_n)) else 0.0
+    if model == "motor" and fmax > MAX_FREE_FORCE_N:
+        raise IdentifyError(f"log {path}: the load cell read up to {fmax:.0f} N: the pad was on the disc; the motor "
+                            "model needs the wedge off it (plant.air_gap_enabled, ident-* motor experiments) or "
+                            "use --model full")
+    if model == "full" and fmax <= MAX_FREE_FORCE_N:
+        raise IdentifyError(f"log {path}: the load cell never exceeded {MAX_FREE_FORCE_N:g} N: no contact, "
+                            "--model full needs the pad on the disc (use --model motor)")
+    return rec
+
+
+# ------------------------------------------------------------------ the model
+def _cont(p: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous A, B of [i, w, theta] (motor; with k_th the load spring of the full model)."""
+    A = np.array([[-p["R"] / p["L"], -p["Ke"] / p["L"], 0.0],
+                  [p["k"], -p["d"], -p.get("kth", 0.0)],
+                  [0.0, 1.0, 0.0]])
+    B = np.array([[1.0 / p["L"]], [0.0], [0.0]])
+    return A, B
+
+
+def _zoh_parts(A: np.ndarray, B: np.ndarray, dt: float, f: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ad and the two input matrices of a ZOH with a fractional delay f*dt (0 <= f < 1):
+    x+ = Ad x + G0 u[k] + G1 u[k-1]."""
+    from sim_backend.model import ContinuousModel, zoh
+    C0, D0 = np.zeros((1, 3)), np.zeros((1, 1))
+    ad, g_late = zoh(ContinuousModel(A, B, C0, D0), (1 - f) * dt)
+    ad_f, g_early = zoh(ContinuousModel(A, B, C0, D0), f * dt) if f > 0 else (np.eye(3), np.zeros((3, 1)))
+    Ad = ad @ ad_f
+    return Ad, g_late, ad @ g_early
+
+
+def simulate(p: dict, u: np.ndarray, dt: float, theta0: float) -> np.ndarray:
+    """States [i, w, theta] (rows = samples) from rest for the held voltages ``u``; y[k] after u[:k]."""
+    from scipy.signal import lfilter
+    A, B = _cont(p)
+    tau = max(p.get("tau", 0.0), 0.0) / dt
+    m, f = int(math.floor(tau)), tau - math.floor(tau)
+    Ad, G0, G1 = _zoh_parts(A, B, dt, f)
+    us = np.concatenate([np.zeros(m), u])[: len(u)]        # delayed by m whole periods
+    us1 = np.concatenate([[0.0], us])[: len(u)]            # and one more for the early part
+    # exact linear recursion x[k+1] = Ad x[k] + G0 us[k] + G1 us1[k], by modal-free lfilter on each state
+    out = np.empty((len(u), 3))
+    from scipy.signal import ss2tf
+    for j in range(3):
+        C = np.zeros((1, 3))
+        C[0, j] = 1.0
+        for G, v in ((G0, us), (G1, us1)):
+            num, den = ss2tf(Ad, G, C, np.zeros((1, 1)))
+            y = lfilter(num[0], den, v)
+            if G is G0:
+                acc = y
+            else:
+                acc = acc + y
+        # ss2tf's num has the direct term at z^0; a strictly proper system gives y[k] from u[:k]
+        out[:, j] = acc
+    out[:, 2] += theta0
+    return out
+
+
+# ------------------------------------------------------------------ the fit
+_MOTOR_NAMES = ("R", "L", "Ke", "k", "d")
+
+
+def _reference() -> dict:
+    from ewbd.config import load_config
+    p = load_config(None)[0].plant
+    return {"R": p.motor_resistance_ohm, "L": p.motor_inductance_h, "Ke": p.motor_back_emf_v_s_per_rad,
+            "k": p.motor_torque_constant_nm_per_a / p.motor_inertia_kg_m2,
+            "d": p.motor_friction_nm_s_per_rad / p.motor_inertia_kg_m2}
+
+
+def _vaf(y: np.ndarray, yhat: np.ndarray) -> float:
+    ok = ~np.isnan(y) & ~np.isnan(yhat)
+    if ok.sum() < 3 or np.var(y[ok]) == 0:
+        return float("nan")
+    return float(100.0 * (1.0 - np.var(y[ok] - yhat[ok]) / np.var(y[ok])))
+
+
+def _jacobian(resid, x: np.ndarray, r0: np.ndarray, lo: list[float], hi: list[float]) -> np.ndarray:
+    """Central differences at the optimum (one-sided at a bound); a parameter held at its bound
+    gets a zero column, so it drops out of the covariance instead of distorting it."""
+    J = np.zeros((len(r0), len(x)))
+    for j in range(len(x)):
+        h = 1e-6 * max(1.0, abs(x[j])) if np.isfinite(lo[j]) and lo[j] < -1e8 else 1e-5 * max(1.0, abs(x[j]))
+        up, dn = x.copy(), x.copy()
+        up[j] = min(x[j] + h, hi[j])
+        dn[j] = max(x[j] - h, lo[j])
+        if up[j] - dn[j] <= 0:
+            continue
+        J[:, j] = (resid(up) - resid(dn)) / (up[j] - dn[j])
+    return J
+
+
+def _spans(masks: list[np.ndarray]) -> list[tuple[int, int]]:
+    """Index spans of each channel's residuals in the stacked residual vector."""
+    out, a = [], 0
+    for m in masks:
+        out.append((a, a + int(m.sum())))
+        a += int(m.sum())
+    return out
+
+
+def _integrated_autocorrelation(e: np.ndarray, max_lag: int = 500) -> float:
+    """1 + 2 sum of the residual autocorrelation up to its first drop below 0.05 (>= 1)."""
+    e = e - e.mean()
+    v = float(e @ e)
+    if len(e) < 10 or v == 0:
+        return 1.0
+    n = len(e)
+    f = np.fft.rfft(e, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[: min(max_lag, n - 1) + 1] / v
+    tau = 1.0
+    for rho in acf[1:]:
+        if rho < 0.05:
+            break
+        tau += 2.0 * rho
+    return tau
+
+
+def _speed(theta: np.ndarray, dt: float) -> np.ndarray:
+    w = np.full_like(theta, np.nan)
+    w[1:] = np.diff(theta) / dt
+    return w
+
+
+def fit(rec: Record, model: str = "motor") -> dict:
+    """Estimates (config keys), standard errors, identifiability, VAF on the held-out segment."""
+    from scipy.optimize import least_squares
+    ref = _reference()
+    names = list(_MOTOR_NAMES)
+    x0 = [math.log(ref[n]) for n in names]
+    theta0 = float(rec.theta_rad[~np.isnan(rec.theta_rad)][0])
+    if model == "full":
+        # static gain force/angle and the load spring: start from a least-squares line and the reference
+        ok = ~np.isnan(rec.force_n) & ~np.isnan(rec.theta_rad)
+        g0 = float(np.polyfit(rec.theta_rad[ok] - theta0, rec.force_n[ok], 1)[0])
+        names += ["kth", "g"]
+        x0 += [math.log(max(_reference_kth(), 1e-6)), math.log(max(g0, 1e-6))]
+    n_log = len(names)
+    # nuisance parameters: input delay, current-sensor offset, encoder offset (the encoder floors
+    # to whole counts: on average half a count below the angle), load-cell offset
+    names += ["tau", "i_off", "th_off"] + (["f_off"] if model == "full" else [])
+    x0 += [0.5 * rec.dt_s, 0.0, 0.0] + ([0.0] if model == "full" else [])
+    lo = [v - 8.0 for v in x0[:n_log]] + [0.0, -np.inf, -np.inf] + ([-np.inf] if model == "full" else [])
+    hi = [v + 8.0 for v in x0[:n_log]] + [4.0 * rec.dt_s, np.inf, np.inf] + ([np.inf] if model == "full" else [])
+    n_fit = int(len(rec.u_v) * FIT_FRACTION)
+    for seg, part in (("fit", rec.u_v[:n_fit]), ("validation", rec.u_v[n_fit:])):
+        if np.std(part) < MIN_VOLTAGE_STD_V:
+            raise IdentifyError(f"the {seg} segment ({'first' if seg == 'fit' else 'last'} "
+                                f"{100 * (FIT_FRACTION if seg == 'fit' else 1 - FIT_FRACTION):.0f} % of the "
+                                f"experiment) has no excitation (voltage std {np.std(part):.2g} V): use an "
+                                "experiment that excites the whole record")
+    fit_mask = np.zeros(len(rec.u_v), bool)
+    fit_mask[:n_fit] = True
+    chans = [("i", rec.i_a), ("theta", rec.theta_rad)] + ([("force", rec.force_n)] if model == "full" else [])
+    valid = [fit_mask & ~np.isnan(y) for _, y in chans]
+    scale = [float(np.nanstd(y[v])) or 1.0 for (_, y), v in zip(chans, valid)]
+
+    def params(x):
+        p = {n: (math.exp(v) if i < n_log else v) for i, (n, v) in enumerate(zip(names, x))}
+        return p
+
+    def predict(x):
+        p = params(x)
+        s = simulate(p, rec.u_v, rec.dt_s, theta0)
+        preds = [s[:, 0] + p["i_off"], s[:, 2] + p["th_off"]]
+        if model == "full":
+            preds.append(p["g"] * (s[:, 2] - theta0) + p["f_off"])
+        return preds, s
+
+    def resid(x):
+        preds, _ = predict(x)
+        return np.concatenate([(y[v] - yh[v]) / sc for (_, y), yh, v, sc in zip(chans, preds, valid, scale)])
+
+    x = np.array(x0, float)
+    for _ in range(2):  # then re-weight each channel by its own residual RMS (approximate ML)
+        sol = least_squares(resid, x, bounds=(lo, hi), x_scale="jac", method="trf", max_nfev=400)
+        x = sol.x
+        preds, _ = predict(x)
+        scale = [float(np.sqrt(np.mean((y[v] - yh[v]) ** 2))) or 1.0
+                 for (_, y), yh, v in zip(chans, preds, valid)]
+    sol = least_squares(resid, x, bounds=(lo, hi), x_scale="jac", method="trf", max_nfev=400)
+    x = sol.x
+    r = sol.fun
+    Jm = _jacobian(resid, x, r, lo, hi)
+    dof = max(len(r) - len(x), 1)
+    # residuals that are correlated in time carry fewer independent samples than their count:
+    # inflate the covariance by the largest integrated autocorrelation time of a channel
+    taus = [_integrated_autocorrelation(r[a:b]) for a, b in _spans(valid)]
+    s2 = float(r @ r) / dof * max(taus)
+    try:
+        cov = np.linalg.pinv(Jm.T @ Jm) * s2
+    except np.linalg.LinAlgError:
+        cov = np.full((len(x), len(x)), np.inf)
+    at_bound = [i < n_log and (abs(x[i] - lo[i]) < 1e-3 or abs(x[i] - hi[i]) < 1e-3) for i in range(len(x))]
+    ix = {n: i for i, n in enumerate(names)}
+
+    def log_se(combo: dict[str, float]) -> float:
+        """stderr of sum(c * log p) (delta method on the log-parameters)."""
+        c = np.zeros(len(x))
+        for n, w in combo.items():
+            c[ix[n]] = w
+        return float(math.sqrt(max(c @ cov @ c, 0.0)))
+
+    p = params(x)
+    # config-key quantities as products of powers of the fitted log-parameters
+    quantities = {
+        "R_m": (p["R"], {"R": 1}), "L_m": (p["L"], {"L": 1}), "K_e": (p["Ke"], {"Ke": 1}),
+        "K_t": (p["Ke"], {"Ke": 1}),                                         # K_t = K_e (assumption)
+        "J_m": (p["Ke"] / p["k"], {"Ke": 1, "k": -1}),
+        "D_m": (p["d"] * p["Ke"] / p["k"], {"d": 1, "Ke": 1, "k": -1}),
+    }
+    depends = {"R_m": ["R"], "L_m": ["L"], "K_e": ["Ke"], "K_t": ["Ke"], "J_m": ["Ke", "k"], "D_m": ["d", "Ke", "k"]}
+    assumptions = [
+        "K_t = K_e: an ideal motor in SI units (the reference's 0.0156 vs 0.0158 differ by 1.3 %); "
+        "J_m and D_m follow from K_t/J_m and D_m/J_m under it",
+        "viscous friction only (no Coulomb term), linear motor, voltage held over each period (ZOH)",
+    ]
+    not_ident: list[str] = []
+    if model == "full":
+        geo = _geometry()
+        # g = K_cal t a3 a4 * s (s: the series factor of screw and wedge springs, ~0.998 at the reference)
+        quantities["K_cal"] = (p["g"] / geo["g_per_kcal"], {"g": 1})
+        depends["K_cal"] = ["g"]
+        # k_theta J = a3^2 a4^2 series |kw| / eta with kw = K_cal t (mu - t) at the configured mu
+        kcal = quantities["K_cal"][0]
+        eta = geo["a3a4_sq"] * kcal * geo["t"] * (geo["t"] - geo["mu"]) / (p["kth"] * p["Ke"] / p["k"])
+        quantities["eta"] = (eta, {"g": 1, "kth": -1, "Ke": -1, "k": 1})
+        depends["eta"] = ["g", "kth", "Ke", "k"]
+        assumptions.append(f"mu = {geo['mu']:g} (configured): the screw efficiency follows from the load spring "
+                           "under it; the screw mode (~8 kHz) is above the loop rate, so K_a and D_a are not "
+                           "observable; quasi-static force F = g theta")
+        not_ident += [KEYS["K_a"], KEYS["D_a"]]
+    estimates: dict[str, dict[str, float]] = {}
+    for name, (value, combo) in quantities.items():
+        se_rel = log_se(combo)
+        bad = any(at_bound[ix[n]] for n in depends[name]) or not math.isfinite(se_rel) \
+            or se_rel > IDENTIFIABLE_REL_STDERR
+        if bad:
+            not_ident.append(KEYS[name])
+        else:
+            estimates[KEYS[name]] = {"value": float(value), "stderr": float(value * se_rel)}
+    # validation: simulate the whole record, score the part the fit did not use
+    preds, s = predict(x)
+    val = np.zeros(len(rec.u_v), bool)
+    val[n_fit:] = True
+    vaf_i = _vaf(np.where(val, rec.i_a, np.nan), np.where(val, preds[0], np.nan))
+    w_meas, w_sim = _speed(rec.theta_rad, rec.dt_s), _speed(preds[1], rec.dt_s)
+    vaf_w = _vaf(np.where(val, w_meas, np.nan), np.where(val, w_sim, np.nan))
+    vafs = {"current": vaf_i, "speed": vaf_w}
+    if model == "full":
+        vafs["force"] = _vaf(np.where(val, rec.force_n, np.nan), np.where(val, preds[2], np.nan))
+    return {"model": model, "profile": rec.profile, "backend": rec.backend, "rate_hz": 1.0 / rec.dt_s,
+            "samples": int(len(rec.u_v)), "fit_samples": n_fit, "validation_samples": int(len(rec.u_v) - n_fit),
+            "estimates": estimates, "not_identifiable": not_ident, "assumptions": assumptions,
+            "vaf_pct": float(min(v for v in vafs.values() if math.isfinite(v))) if any(
+                math.isfinite(v) for v in vafs.values()) else float("nan"),
+            "vaf_pct_by_channel": vafs,
+            "delay_s": float(p["tau"]), "current_offset_a": float(p["i_off"]),
+            "_signals": {"t_s": rec.t_s, "i_meas": rec.i_a, "i_sim": preds[0], "w_meas": w_meas, "w_sim": w_sim,
+                         "u_v": rec.u_v, "split_s": n_fit * rec.dt_s}}
+
+
+def _geometry() -> dict:
+    return _GEOMETRY
+
+
+_GEOMETRY: dict = {}
+
+
+def _set_geometry(plant) -> None:
+    """Geometry of the configured plant (known on the rig: ratio, lead, angles), for --model full."""
+    t = math.tan(math.radians(plant.alpha_deg))
+    a3 = plant.lead_m * plant.n_a / (2 * math.pi)
+    a4 = math.cos(plant.beta_rad)
+    ka = plant.screw_stiffness_n_per_m
+    kw = plant.caliper_stiffness_n_per_m * t * (plant.mu - t)
+    series = (ka / a4 ** 2) / (ka / a4 ** 2 - kw)   # x_w/theta = a3 a4 * series
+    _GEOMETRY.update(t=t, mu=plant.mu, a3a4_sq=(a3 * a4) ** 2 * series,
+                     g_per_kcal=t * a3 * a4 * series)
+
+
+def _reference_kth() -> float:
+    from ewbd.config import load_config
+    p = load_config(None)[0].plant
+    t = math.tan(math.radians(p.alpha_deg))
+    a3, a4 = p.lead_m * p.n_a / (2 * math.pi), math.cos(p.beta_rad)
+    return (a3 * a4) ** 2 * p.caliper_stiffness_n_per_m * t * (t - p.mu) / p.screw_efficiency / p.motor_inertia_kg_m2
+
+
+# ------------------------------------------------------------------ output
+def format_result(res: dict) -> str:
+    lines = [f"identify ({res['model']} model) from {res['profile']} on {res['backend']}, {res['rate_hz']:g} Hz, "
+             f"{res['samples']} samples ({res['fit_samples']} fit, {res['validation_samples']} validation)"]
+    for key, e in res["estimates"].items():
+        rel = 100 * e["stderr"] / e["value"] if e["value"] else float("nan")
+        lines.append(f"  {key:<40} {e['value']:12.5g}  +- {e['stderr']:.3g}  ({rel:.2f} %)")
+    for key in res["not_identifiable"]:
+        lines.append(f"  {key:<40} {'not identifiable':>12}  (the data cannot determine it)")
+    by = ", ".join(f"{k} {v:.2f} %" for k, v in res["vaf_pct_by_channel"].items())
+    lines.append(f"  VAF on the validation segment: {res['vaf_pct']:.2f} % ({by}); input delay "
+                 f"{res['delay_s'] * 1e3:.2f} ms, current offset {res['current_offset_a'] * 1e3:.1f} mA")
+    lines += [f"  assumption: {a}" for a in res["assumptions"]]
+    return "\n".join(lines)
+
+
+def snippet(res: dict) -> str:
+    """A config snippet with the identified values (merge it with --config)."""
+    lines = [f"# ewbd identify ({res['model']} model) from {res['profile']}: VAF {res['vaf_pct']:.2f} %",
+             "# not identifiable (kept from the base config): " + (", ".join(res["not_identifiable"]) or "none"),
+             "plant:"]
+    for key, e in res["estimates"].items():
+        lines.append(f"  {key.split('.', 1)[1]}: {e['value']:.6g}   # +- {e['stderr']:.2g}")
+    return "\n".join(lines) + "\n"
+
+
+def plot(res: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    s = res["_signals"]
+    fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    ax[0].plot(s["t_s"], s["u_v"], color="k", lw=0.8)
+    ax[0].set_ylabel("voltage V")
+    ax[1].plot(s["t_s"], s["i_meas"], lw=0.6, label="measured")
+    ax[1].plot(s["t_s"], s["i_sim"], lw=0.9, label="simulated (identified)")
+    ax[1].set_ylabel("current A")
+    ax[2].plot(s["t_s"], s["w_meas"], lw=0.6, label="measured (encoder)")
+    ax[2].plot(s["t_s"], s["w_sim"], lw=0.9, label="simulated (identified)")
+    ax[2].set_ylabel("speed rad/s")
+    ax[2].set_xlabel("time since arming s")
+    for a in ax:
+        a.axvline(s["split_s"], color="grey", ls="--", lw=0.8)
+        a.grid(alpha=0.3)
+    ax[1].legend(loc="upper right")
+    ax[0].set_title(f"ewbd identify: fit | validation (VAF {res['vaf_pct']:.1f} %)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def identify_log(path: str, model: str = "motor", config_plant=None) -> dict:
+    """Read and identify; ``config_plant`` gives the known geometry for --model full (default: reference)."""
+    from ewbd.config import load_config
+    from ewbd.report import load
+    _set_geometry(config_plant or load_config(None)[0].plant)
+    log = load(path)
+    return fit(extract(log, path, model), model)
+
+
+def cmd_identify(args) -> int:
+    from ewbd.report import check_plot_path
+    if args.plot:
+        check_plot_path(args.plot)
+    if args.write:
+        w = Path(args.write)
+        if w.exists() and not args.force:
+            raise LogPathError(f"--write {args.write}: exists (give --force to overwrite)")
+        if not (w.parent if str(w.parent) else Path(".")).is_dir():
+            raise LogPathError(f"--write {args.write}: directory {w.parent} does not exist")
+    plant = None
+    if args.config:
+        from ewbd.config import load_config
+        plant = load_config(args.config)[0].plant
+    res = identify_log(args.log, args.model, plant)
+    if args.plot:
+        plot(res, args.plot)
+    if args.write:
+        try:
+            Path(args.write).write_text(snippet(res))
+        except OSError as exc:
+            raise LogPathError(f"--write {args.write}: cannot write ({exc.strerror or exc})") from None
+    out = {k: v for k, v in res.items() if not k.startswith("_")}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(format_result(out))
+    return 0
+
+
+def add_parsers(sub) -> None:
+    """`ewbd identify` and `ewbd motor-curve`."""
+    p = sub.add_parser("identify", help="motor (and stiffness) parameters from a logged ident-* experiment")
+    p.add_argument("log", metavar="LOG.mcap")
+    p.add_argument("--model", choices=("motor", "full"), default="motor",
+                   help="motor: R, L, K_e, K_t, J, D (wedge off the disc); full: also the stiffness in contact")
+    p.add_argument("--config", metavar="FILE", help="the rig's config (its geometry, for --model full)")
+    p.add_argument("--json", action="store_true", help="one JSON object: estimates, not_identifiable, ...")
+    p.add_argument("--plot", metavar="FILE.png", help="measured vs simulated current and speed")
+    p.add_argument("--write", metavar="FILE.yaml", help="a config snippet with the identified values")
+    p.add_argument("--force", action="store_true", help="let --write overwrite an existing file")
+    p.set_defaults(func=cmd_identify)
+    from ewbd import motor_curve
+    motor_curve.add_parser(sub)
