@@ -125,9 +125,10 @@ def cmd_run(args) -> int:
         summary = daemon.run(config, raw, opts)
     finally:
         _remove_empty(created)  # a run refused before its log was created leaves no directory either
+    log_data = summary.pop("log_data", None)  # the ticks the writer wrote (None: too long a run to keep)
     if log is not None and summary.get("logger", {}).get("ticks_logged"):
-        from ewbd.report import load, report_steps
-        steps = report_steps(load(log))
+        from ewbd.report import checked, load, report_steps
+        steps = report_steps(checked(log_data, log) if log_data is not None else load(log))
         summary["steps"] = [s.as_dict() for s in steps]
     if args.json:
         print(json.dumps(summary, indent=2, default=float))
@@ -280,7 +281,14 @@ def add_firmware_sim_parser(subparsers) -> None:
     p.set_defaults(func=cmd_firmware_sim)
 
 
-def build_parser() -> argparse.ArgumentParser:
+#: subcommands whose modules take long to import (scipy, python-control, pydantic: most of a
+#: second): their parsers are built only for their own command or for --help, so that `ewbd run`
+#: and `ewbd report` do not pay for them at start-up
+LAZY_COMMANDS = {"tune": "ewbd.tune", "robustness": "ewbd.tune", "identify": "ewbd.identify", "motor-curve": "ewbd.identify"}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``command``, the lazy subcommands other than that one are left out."""
     parser = OneLineParser(prog="ewbd", description="Electronic wedge brake rig controller daemon")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -339,17 +347,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
 
-    from ewbd import tune
-    tune.add_parsers(sub)  # `ewbd tune` and `ewbd robustness`
-    from ewbd import identify
-    identify.add_parsers(sub)  # `ewbd identify` and `ewbd motor-curve`
+    import importlib
+    for module in dict.fromkeys(LAZY_COMMANDS.values()):  # their add_parsers(sub), only when needed
+        if command is None or LAZY_COMMANDS.get(command) == module:
+            importlib.import_module(module).add_parsers(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    known = set(parser._subparsers._group_actions[0].choices)  # noqa: SLF001
+    first = argv[0] if argv else None
+    parser = build_parser(None if first in ("-h", "--help") else first)
+    known = set(parser._subparsers._group_actions[0].choices) | set(LAZY_COMMANDS)  # noqa: SLF001
     if not argv or (argv[0] not in known and argv[0] not in ("-h", "--help")):
         argv = ["run"] + argv  # `ewbd` alone means `ewbd run`
     args = parser.parse_args(argv)

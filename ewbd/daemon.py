@@ -161,8 +161,9 @@ def open_backend(config: EwbdConfig, backend: str, channel: str | None, fast: bo
 
 
 def new_logger(path: Path, config: EwbdConfig, raw_config: dict, pid: PID, driver, *, blocking: bool,
-               config_file: str | None, run_info: dict[str, str]):
-    """An MCAP logger (not yet started) with the run's metadata and config attachments."""
+               config_file: str | None, run_info: dict[str, str], keep_columns: bool = False):
+    """An MCAP logger (not yet started) with the run's metadata and config attachments
+    (``keep_columns``: the writer hands back what it wrote, for `ewbd run`'s step table)."""
     from ewbd.mcaplog.writer import McapLogger
     effective = yaml.safe_dump(raw_config, sort_keys=False)
     meta = {"config": {"yaml": effective, **run_info}, "versions": _versions(),
@@ -172,7 +173,7 @@ def new_logger(path: Path, config: EwbdConfig, raw_config: dict, pid: PID, drive
         attachments.append((Path(config_file).name, "application/yaml", Path(config_file).read_bytes()))
     return McapLogger(path, metadata=meta, attachments=attachments, with_plant=driver.plant_state() is not None,
                       blocking=blocking, batch_ticks=config.logging.batch_ticks,
-                      max_queued_batches=config.logging.max_queued_batches)
+                      max_queued_batches=config.logging.max_queued_batches, keep_columns=keep_columns)
 
 
 def make_runner(config: EwbdConfig, driver, pid: PID, programme: Profile | None, *, fast: bool,
@@ -235,7 +236,7 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         pid = profile.make_controller(config)  # the PID, or an experiment's voltage programme
         if opts.log_path is not None:
             sink = new_logger(opts.log_path, config, raw_config, pid, driver, blocking=opts.fast,
-                              config_file=opts.config_file,
+                              config_file=opts.config_file, keep_columns=True,
                               run_info={"backend": opts.backend, "profile": profile.name,
                                         "duration_s": repr(duration), "fast": str(opts.fast)})
             sink.start()
@@ -268,6 +269,7 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         summary["logger"] = {"ticks_logged": stats.ticks_logged, "ticks_dropped": stats.ticks_dropped,
                              "batches_dropped": stats.batches_dropped, "events_logged": stats.events_logged,
                              "bytes_written": stats.bytes_written, "writer_error": stats.writer_error}
+        summary["log_data"] = stats.log  # what the file holds, in memory (not JSON: cmd_run takes it out)
     return summary
 
 

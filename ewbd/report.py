@@ -42,6 +42,11 @@ def load(path: str | Path):
         log = read_log(p)
     except Exception as exc:  # any reader failure is a bad input file here
         raise LogReadError(f"log file {path}: not a readable ewbd MCAP ({exc})") from None
+    return checked(log, path)
+
+
+def checked(log, path: str | Path):
+    """The log if it has ticks to report on (read from its file, or kept by `ewbd run`'s writer)."""
     for topic in ("/ewb/telemetry", "/ewb/control"):
         if topic not in log.topics or len(log.topics[topic]) == 0:
             if log.truncated:

@@ -8,16 +8,41 @@ from __future__ import annotations
 import time
 
 
+#: how long before a deadline the loop stops sleeping and spins on the clock.  The kernel wakes
+#: a sleeping thread tens of us late (timer interrupt, scheduler, the CPU's idle state; ~55 us
+#: typical on the CI VMs, cyclictest's own p50), more under load; a spin from a wake-up that
+#: early ends within a microsecond of the deadline.  The price is the spin: about
+#: (margin - typical wake-up latency) per tick of one core, ~5 % at 1 kHz for 100 us.
+SPIN_MARGIN_S = 100e-6
+
+
 class MonotonicClock:
+    """Real time. ``sleep_until`` is a hybrid wait: sleep to ``spin_margin_s`` before the deadline,
+    then spin on the clock (0 = sleep only)."""
+
     simulated = False
+
+    def __init__(self, spin_margin_s: float = SPIN_MARGIN_S):
+        if not 0.0 <= spin_margin_s < 0.01:
+            raise ValueError("spin_margin_s must be in [0, 10 ms)")
+        self.spin_margin_s = spin_margin_s
+        self.spin_s = 0.0  # time spent spinning, in all (the CPU the wait costs)
 
     def now(self) -> float:
         return time.monotonic()
 
     def sleep_until(self, t_s: float) -> None:
-        delay = t_s - time.monotonic()
+        monotonic = time.monotonic
+        now = monotonic()
+        delay = t_s - self.spin_margin_s - now
         if delay > 0:
             time.sleep(delay)  # clock_nanosleep on CLOCK_MONOTONIC in CPython 3.11+
+            now = monotonic()
+        if now < t_s:
+            spin_start = now
+            while now < t_s:  # the GIL is released to other threads at the switch interval
+                now = monotonic()
+            self.spin_s += now - spin_start
 
 
 class SimulatedClock:

@@ -6,8 +6,14 @@ import ctypes.util
 import errno
 import gc
 import os
+import sys
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+#: how long another thread of the process may keep the GIL once the loop thread wants it (woken
+#: from its sleep): CPython's default is 5 ms, five periods at 1 kHz.  The other threads (status
+#: line, event printer, notify, control server) wake rarely and hold it briefly, so forcing a
+#: switch this often costs them next to nothing.
+SWITCH_INTERVAL_S = 100e-6
 
 
 def _why(exc: OSError) -> str:
@@ -46,6 +52,7 @@ _held: list[int] = []  # file descriptors held open for the process's lifetime
 
 def apply_process_settings(rt) -> list[str]:
     warnings = []
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     if rt.cpu_dma_latency_us is not None:
         try:
             fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)

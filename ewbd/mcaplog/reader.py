@@ -105,7 +105,7 @@ class _Channel:
 
     def __init__(self, cid: int, topic: str, encoding: str, schema):
         self.id, self.topic, self.encoding, self.schema = cid, topic, encoding, schema
-        self.parts: list[tuple[np.ndarray, np.ndarray]] = []  # (chunk bytes as u8, record starts)
+        self.parts: list[tuple[np.ndarray, int, int, int]] = []  # (chunk bytes, first record, count, stride)
 
 
 class _Reader:
@@ -178,7 +178,7 @@ class _Reader:
             (cid,) = _U16.unpack_from(buf, start)
             if u8 is None:  # outside a chunk: a copy (the file's mmap is closed after reading)
                 u8, off = np.frombuffer(bytes(buf[off:end]), dtype=np.uint8), 0
-            self._add_messages(cid, u8, np.array([off], dtype=np.int64))
+            self._add_messages(cid, u8, off)
         elif op == OP_METADATA:
             name, o = _str(buf, start)
             self.metadata[name] = _map(buf, o)
@@ -188,11 +188,12 @@ class _Reader:
             (dl,) = _U64.unpack_from(buf, o)
             self.attachments[name] = (media, bytes(buf[o + 8:o + 8 + dl]))
 
-    def _add_messages(self, cid: int, u8, starts: np.ndarray) -> None:
+    def _add_messages(self, cid: int, u8, first: int, count: int = 1, stride: int = 0) -> None:
+        """``count`` Message records of channel ``cid`` at ``first``, ``first + stride``, ... in ``u8``."""
         ch = self.channels.get(cid)
         if ch is None:
             raise _Truncated(f"message on channel {cid} before its channel record")
-        ch.parts.append((u8, starts))
+        ch.parts.append((u8, first, count, stride))
 
     # -------------------------------------------------------------- inside a chunk
     def _records(self, raw: bytes) -> None:
@@ -238,22 +239,18 @@ class _Reader:
         count = (len(raw) - at) // period
         if count < 1:
             return 0
-        bases = at + np.arange(count, dtype=np.int64) * period
         ok = np.ones(count, dtype=bool)
         for off, ln, cid in run:
-            p = bases + (off - run[0][0])
-            ok &= u8[p] == OP_MESSAGE
-            ok &= u8[p[:, None] + 1 + _BYTES8].view("<u8").ravel() == ln
-            ok &= u8[p[:, None] + 9 + _BYTES8[:2]].view("<u2").ravel() == cid
+            hdr = _strided(u8, at + off - run[0][0], count, period, 11)  # opcode, length, channel
+            ok &= hdr[:, 0] == OP_MESSAGE
+            ok &= np.ascontiguousarray(hdr[:, 1:9]).view("<u8").ravel() == ln
+            ok &= np.ascontiguousarray(hdr[:, 9:11]).view("<u2").ravel() == cid
         bad = np.flatnonzero(~ok)
         return int(bad[0]) if len(bad) else count
 
     def _flush_run(self, u8, run: list, repeats: int = 1, period: int = 0) -> None:
-        if not run:
-            return
-        base = np.arange(repeats, dtype=np.int64) * period
         for off, _ln, cid in run:
-            self._add_messages(cid, u8, base + off)
+            self._add_messages(cid, u8, off, repeats, period)
 
     # -------------------------------------------------------------- decoding
     def decode(self) -> tuple[dict[str, TopicData], list[Event], dict[str, tuple[str, str, bytes]]]:
@@ -274,29 +271,32 @@ class _Reader:
         return topics, events, topic_schemas
 
 
+def _strided(u8: np.ndarray, first: int, count: int, stride: int, width: int) -> np.ndarray:
+    """``count`` rows of ``width`` bytes, ``stride`` apart from ``first`` (a view, no copy)."""
+    return np.lib.stride_tricks.as_strided(u8[first:], shape=(count, width), strides=(stride, 1), writeable=False)
+
+
 def _gather(parts: list) -> tuple[list, np.ndarray, np.ndarray]:
-    """Per part: the bodies (a 2-D uint8 array when all have one length, else a list of bytes)."""
+    """The bodies (per run of equal lengths a 2-D uint8 array), log and publish times of ``parts``."""
     bodies, log_t, pub_t = [], [], []
-    for u8, starts in parts:
-        if not len(starts):
-            continue
-        lens = u8[starts[:, None] + 1 + _BYTES8].view("<u8").ravel().astype(np.int64) - 22
-        log_t.append(u8[starts[:, None] + 15 + _BYTES8].view("<u8").ravel())
-        pub_t.append(u8[starts[:, None] + 23 + _BYTES8].view("<u8").ravel())
-        first = starts + MSG_HEADER_SIZE
-        if np.all(lens == lens[0]):
-            bodies.append(u8[first[:, None] + np.arange(lens[0])])
+    for u8, first, count, stride in parts:
+        hdr = np.ascontiguousarray(_strided(u8, first, count, stride, MSG_HEADER_SIZE))
+        lens = hdr[:, 1:9].copy().view("<u8").ravel()
+        log_t.append(hdr[:, 15:23].copy().view("<u8").ravel())
+        pub_t.append(hdr[:, 23:31].copy().view("<u8").ravel())
+        body_len = int(lens[0]) - 22  # a strided part has one length (checked by _periods)
+        rows = _strided(u8, first + MSG_HEADER_SIZE, count, stride, body_len)
+        if bodies and bodies[-1][-1].shape[1] == body_len:  # merge runs of one body length
+            bodies[-1].append(rows)
         else:
-            bodies.append([u8[a:a + b].tobytes() for a, b in zip(first.tolist(), lens.tolist())])
+            bodies.append([rows])
+    bodies = [np.concatenate(b) if len(b) > 1 else np.ascontiguousarray(b[0]) for b in bodies]
     cat = lambda xs: np.concatenate(xs).view(np.int64) if xs else np.zeros(0, np.int64)  # noqa: E731
     return bodies, cat(log_t), cat(pub_t)
 
 
 def _rows(bodies: list) -> list[bytes]:
-    out = []
-    for b in bodies:
-        out.extend(b) if isinstance(b, list) else out.extend(r.tobytes() for r in b)
-    return out
+    return [r.tobytes() for b in bodies for r in b]
 
 
 def _decode_each(ch: _Channel, sc, bodies: list) -> list[dict]:
@@ -322,7 +322,7 @@ def _decode_columns(ch: _Channel, sc, bodies: list) -> dict[str, np.ndarray]:
     if ch.encoding == "cdr" and sc is not None and sc[1] == "ros2msg":
         text = sc[2].decode()
         le, be = fixed_dtype(text), fixed_dtype(text, big_endian=True)
-        if le is not None and all(not isinstance(b, list) and b.shape[1] >= le.itemsize for b in bodies):
+        if le is not None and all(b.shape[1] >= le.itemsize for b in bodies):
             parts: dict[str, list[np.ndarray]] = {f: [] for f in le.names}
             for b in bodies:
                 kinds = b[:, :2]
