@@ -53,9 +53,10 @@ from tests.harness.fixtures import vcan_env  # noqa: F401  (fixture)
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 RATE = 200
-# the guest overruns tens of times a second under load: the rig's 100 on-time ticks before
-# arming may never come there (the check itself: tests/test_operator_safety.py)
-ARM_AFTER_TICKS = 20
+# the guest overruns tens of times a second under load (40/s at 200 Hz measured on a busy
+# host): consecutive on-time ticks may never come there, so its runs arm without waiting
+# for them (loop.arm_after_ticks 0; the check itself: tests/test_operator_safety.py)
+ARM_AFTER_TICKS = 0
 FORCE = 2000.0
 DURATION_S = 20.0             # --duration: a backstop only; the script stops the daemon (SIGTERM)
 INJECT_AFTER_ARMED_S = 1.0
