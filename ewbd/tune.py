@@ -517,17 +517,27 @@ def format_result(result: dict) -> str:
 
 
 def infeasible_message(result: dict) -> str:
-    names = {"overshoot": ("overshoot_pct", "%", 1), "rise": ("rise_time_s", "ms", 1e3),
-             "settling": ("settling_time_s", "ms", 1e3), "sse": ("sse_pct", "%", 1),
-             "voltage": ("peak_voltage_v", "V", 1), "time_at_limit": ("time_at_limit_s", "ms", 1e3),
-             "gain_margin": ("gain_margin_db", "dB", 1), "phase_margin": ("phase_margin_deg", "deg", 1),
-             "stable": ("spectral_radius", "", 1)}
-    w = result["worst"]["tuned"]
+    # constraint -> (worst-case column, target key, unit, scale)
+    names = {"overshoot": ("overshoot_pct", "max_overshoot_pct", "%", 1),
+             "rise": ("rise_time_s", "max_rise_time_s", "ms", 1e3),
+             "settling": ("settling_time_s", "max_settling_time_s", "ms", 1e3),
+             "sse": ("sse_pct", "max_steady_state_error_pct", "%", 1),
+             "voltage": ("peak_voltage_v", "max_voltage_v", "V", 1),
+             "time_at_limit": ("time_at_limit_s", "max_time_at_limit_s", "ms", 1e3),
+             "gain_margin": ("gain_margin_db", "min_gain_margin_db", "dB", 1),
+             "phase_margin": ("phase_margin_deg", "min_phase_margin_deg", "deg", 1),
+             "stable": ("spectral_radius", None, "", 1)}
+    w, targets = result["worst"]["tuned"], result["targets"]
     parts = []
     for k in result["violations"]:
-        col, unit, sc = names[k]
+        col, tkey, unit, sc = names[k]
         v = w[col]
-        parts.append(f"{k} {'unbounded' if v is None else format(v * sc, '.4g')}{(' ' + unit) if unit else ''}")
+        if tkey is None:
+            parts.append(f"closed loop unstable (spectral radius {'inf' if v is None else format(v, '.6g')})")
+            continue
+        u = f" {unit}" if unit else ""
+        value = "unbounded" if v is None else f"{v * sc:.4g}{u}"
+        parts.append(f"{k} {value} (target {'>=' if tkey.startswith('min') else '<='} {targets[tkey] * sc:g}{u})")
     gains = ", ".join(f"{k}={_yaml_value(v)}" for k, v in result["gains"].items()
                       if k in STRUCTURES[result["structure"]])
     where = sorted({(r["geometry"], r["mu"]) for r in result["table"]})
