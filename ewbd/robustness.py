@@ -32,10 +32,8 @@ Method choices:
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import sys
 from dataclasses import asdict, dataclass
 
 import numpy as np

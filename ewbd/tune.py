@@ -39,7 +39,6 @@ Method choices, and why:
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -329,7 +328,6 @@ def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = 
          progress: bool = False) -> dict:
     """Search, refine, round; then evaluate the tuned and the configured controller at every scenario."""
     from scipy.optimize import differential_evolution, minimize
-    from ewbd.robustness import scenario_config
     tun = config.tuning
     objective = objective or tun.objective
     structure = structure or tun.structure
