@@ -144,6 +144,10 @@ def cmd_run(args) -> int:
 
 
 def cmd_report(args) -> int:
+    if len(args.logs) != 1:  # `ewbd report A B`: two runs side by side
+        from ewbd.compare import cmd_compare
+        return cmd_compare(args)
+    args.log = args.logs[0]
     from ewbd.report import check_plot_path, format_report, load, plot, report, report_steps
     if args.plot:
         check_plot_path(args.plot)  # before reading: a bad --plot costs nothing and writes nothing
@@ -284,7 +288,8 @@ def add_firmware_sim_parser(subparsers) -> None:
 #: subcommands whose modules take long to import (scipy, python-control, pydantic: most of a
 #: second): their parsers are built only for their own command or for --help, so that `ewbd run`
 #: and `ewbd report` do not pay for them at start-up
-LAZY_COMMANDS = {"tune": "ewbd.tune", "robustness": "ewbd.tune", "identify": "ewbd.identify", "motor-curve": "ewbd.identify"}
+LAZY_COMMANDS = {"tune": "ewbd.tune", "robustness": "ewbd.tune", "identify": "ewbd.identify", "motor-curve": "ewbd.identify",
+                 "replay": "ewbd.replay"}
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -324,7 +329,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("report", help="step metrics of a logged run; --plot draws it")
-    p.add_argument("log", metavar="LOG.mcap")
+    p.add_argument("logs", metavar="LOG.mcap", nargs="+", help="a log, or two (A B) to compare side by side")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="FILE.png", help="draw the run (.png, .svg, .pdf, ...: matplotlib's formats)")
     p.set_defaults(func=cmd_report)

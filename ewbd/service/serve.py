@@ -10,6 +10,7 @@ loop's tick count advances).
 from __future__ import annotations
 
 import copy
+import json
 import os
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -115,6 +116,9 @@ class Service:
         def swap(runner, now_s):
             old.flush_pending()  # the old logger's loop-side batch, from the loop thread
             self.sink.current, self.sink.path = new, path
+            # the parameters in force, exact (json: repr floats), as the new file's first event: a `set`
+            # while the file was being opened is in its config metadata's past, and `ewbd replay` needs it
+            runner.event(now_s, INFO, "controller", json.dumps(runner.pid.params.model_dump()))
             return {"ok": True}
         if self.runner.tick_count == 0 or not self._call_loop(swap)["ok"]:
             self.sink.current, self.sink.path = new, path

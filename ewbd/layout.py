@@ -1,0 +1,162 @@
+"""The shipped Foxglove layout (``foxglove/ewbd-layout.json``), generated with foxglove-sdk's
+``foxglove.layouts`` from the log's own topic table (``ewbd.mcaplog.schemas``): a panel can
+only name a topic and field the writer logs (``_path`` refuses anything else), so the layout
+and the log cannot drift apart. Regenerate after a change of panels or topics:
+
+    .venv/bin/python -m ewbd.layout foxglove/ewbd-layout.json
+
+(``tests/test_layout.py`` regenerates it and compares with the checked-in file, and checks
+every path against a daemon log read by the Foxglove-side reader, @mcap/core.)
+
+The same layout serves a recorded file and the live view (``ewbd run --live``): both carry
+the same channels.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import foxglove.layouts as fl
+
+from ewbd.mcaplog import schemas
+
+LAYOUT_FILE = Path(__file__).resolve().parents[1] / "foxglove" / "ewbd-layout.json"
+
+#: /ewb/control.loop_state codes (ewbd.mcaplog.records.LOOP_STATE_CODES) as indicator rules
+_LOOP_STATE_RULES = ((0, "#9e9e9e", "DISARMED"), (1, "#2e7d32", "ARMED"), (2, "#c62828", "FAULT"))
+
+
+def _fields() -> dict[str, tuple[str, ...]]:
+    """Topic -> the fields the writer logs on it (the contract the layout is built on)."""
+    return {spec.topic: spec.fields for spec in schemas.TICK_TOPICS}
+
+
+def _path(topic: str, field: str) -> str:
+    """A Foxglove message path, refused unless the log carries ``topic.field``."""
+    if field not in _fields().get(topic, ()):
+        raise ValueError(f"layout names {topic}.{field}, which the log does not carry")
+    return f"{topic}.{field}"
+
+
+def _series(topic: str, field: str, label: str, color: str, *, style: str | None = None,
+            step: bool = False) -> fl.PlotSeries:
+    return fl.PlotSeries(value=_path(topic, field), label=label, color=color, line_style=style,
+                         line_interpolation="step" if step else None, timestamp_method="receiveTime")
+
+
+def _plot(title: str, series: list[fl.PlotSeries], y_label: str, *, y_range: tuple[float, float] | None = None) -> fl.PlotPanel:
+    lo, hi = y_range if y_range is not None else (None, None)
+    return fl.PlotPanel(title=title, config=fl.PlotConfig(
+        paths=series, y_axis_label=y_label, min_y_value=lo, max_y_value=hi, show_legend=True,
+        legend_display="floating", floating_legend_position="top-right", is_synced=True))
+
+
+def _indicator(title: str, path: str, rules: list[fl.IndicatorRule], fallback: str) -> fl.IndicatorPanel:
+    return fl.IndicatorPanel(title=title, config=fl.IndicatorConfig(
+        path=path, style="background", rules=rules, fallback_color="#616161", fallback_label=fallback))
+
+
+def _item(content, proportion: float = 1.0) -> fl.SplitItem:
+    return fl.SplitItem(proportion=proportion, content=content)
+
+
+def build_layout() -> fl.Layout:
+    """The brake engineer's view of a run: force against setpoint, the voltage command with its
+    limits and the PID terms, current, encoder angle and motor speed (the model's true states
+    dashed), loop lateness and compute time, the loop state and the output as indicators, and
+    the events log."""
+    from ewbd.config import load_config
+    ctl = load_config()[0].controller  # the default limits (the axis of the voltage plot)
+    T, C, L, P = (schemas.TELEMETRY.topic, schemas.CONTROL.topic, schemas.LOOP.topic, schemas.PLANT.topic)
+    force = _plot("Clamping force vs setpoint", [
+        _series(C, "setpoint_n", "setpoint", "#212121", style="dashed", step=True),
+        _series(T, "force_n", "force (load cell)", "#1565c0"),
+        _series(P, "clamp_force_n", "true force (model)", "#90caf9", style="dotted"),
+    ], "N")
+    margin = 0.1 * (ctl.output_max_v - ctl.output_min_v)
+    voltage = _plot(f"Voltage command (limits {ctl.output_min_v:g} .. {ctl.output_max_v:g} V) and PID terms", [
+        _series(C, "voltage_cmd_v", "command (after limits)", "#c62828"),
+        _series(C, "p_term_v", "P", "#6a1b9a", style="dashed"),
+        _series(C, "i_term_v", "I", "#2e7d32", style="dashed"),
+        _series(C, "d_term_v", "D", "#ef6c00", style="dashed"),
+    ], "V", y_range=(ctl.output_min_v - margin, ctl.output_max_v + margin))
+    current = _plot("Motor current", [
+        _series(T, "current_a", "current (measured)", "#00838f"),
+        _series(P, "i_m_a", "true current (model)", "#80deea", style="dotted"),
+    ], "A")
+    angle = _plot("Encoder angle", [
+        _series(T, "encoder_angle_rad", "encoder", "#4e342e"),
+        _series(P, "theta_m_rad", "true angle (model)", "#bcaaa4", style="dotted"),
+    ], "rad")
+    speed = _plot("Motor speed", [
+        _series(P, "omega_m_radps", "true speed (model)", "#5d4037"),
+    ], "rad/s")
+    timing = _plot("Loop timing", [
+        _series(L, "lateness_us", "lateness", "#283593"),
+        _series(L, "compute_us", "compute", "#f9a825"),
+    ], "µs")
+    state = _indicator("Loop state", _path(C, "loop_state"),
+                       [fl.IndicatorRule(raw_value=str(code), operator="=", color=color, label=label)
+                        for code, color, label in _LOOP_STATE_RULES], "NO DATA")
+    output = _indicator("Driver output", _path(C, "output_enabled"),
+                        [fl.IndicatorRule(raw_value="true", operator="=", color="#2e7d32", label="OUTPUT ON"),
+                         fl.IndicatorRule(raw_value="false", operator="=", color="#9e9e9e", label="SAFE (OFF)")],
+                        "NO DATA")
+    limit = _indicator("Voltage limit", _path(C, "saturated"),
+                       [fl.IndicatorRule(raw_value="true", operator="=", color="#ef6c00", label="AT THE LIMIT"),
+                        fl.IndicatorRule(raw_value="false", operator="=", color="#455a64", label="within limits")],
+                       "NO DATA")
+    events = fl.LogPanel(title="Events", config=fl.LogConfig(topic_to_render=schemas.EVENTS_TOPIC, show_level=True,
+                                                              show_name=True, show_time=True))
+    plots = fl.SplitContainer(direction="column", items=[
+        _item(force, 1.4), _item(voltage, 1.2), _item(current),
+        _item(fl.SplitContainer(direction="row", items=[_item(angle), _item(speed)])),
+        _item(timing, 0.8),
+    ])
+    side = fl.SplitContainer(direction="column", items=[
+        _item(fl.SplitContainer(direction="row", items=[_item(state), _item(output), _item(limit)]), 0.25),
+        _item(events, 1.5),
+        _item(fl.RawMessagesPanel(title="Control message", config=fl.RawMessagesConfig(topic_path=C)), 1.0),
+    ])
+    return fl.Layout(content=fl.SplitContainer(direction="row", items=[_item(plots, 2.6), _item(side, 1.0)]))
+
+
+def layout_json() -> str:
+    """The checked-in text: foxglove-sdk's JSON, indented (reviewable diffs), newline-terminated."""
+    return json.dumps(json.loads(build_layout().to_json()), indent=2, ensure_ascii=False) + "\n"
+
+
+def message_paths(layout: dict) -> list[str]:
+    """Every topic or message path a layout's panels name (Plot series, Indicator, Log, Raw Messages)."""
+    found: list[str] = []
+
+    def walk(node) -> None:
+        if isinstance(node, dict):
+            if node.get("type") == "panel":
+                cfg = node.get("config", {})
+                for s in cfg.get("paths", []) or []:
+                    found.append(s["value"])
+                for key in ("path", "topicToRender", "topicPath"):
+                    if key in cfg:
+                        found.append(cfg[key])
+            for v in node.values():
+                walk(v)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v)
+    walk(layout)
+    return found
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    out = Path(argv[0]) if argv else LAYOUT_FILE
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(layout_json())
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

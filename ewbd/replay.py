@@ -1,0 +1,393 @@
+"""`ewbd replay`: a log's recorded telemetry and setpoints through the controller, offline.
+
+One engine, many faces: the loop's own ``PID`` and ``ControlCycle``; only the driver is the
+log (``LogDriver``: each read returns the tick's recorded sample, each command is kept).
+Each tick is replayed as the loop ran it: a tick with the output enabled ran
+``cycle.update`` and ``cycle.write``; a disarmed, fault or exit tick ran ``cycle.hold``
+(the controller reset, 0 V).
+
+Restarting exactly: every tick's record holds the controller's memories after that tick
+(the integral ``i_term_v``, the derivative filter's output ``d_term_v``, and the inputs
+``setpoint_n`` and ``force_n`` that give the previous error and derivative input,
+``PID.resume``). So the first armed tick of a file (``ewbd serve`` rotated it: the tick
+before is in the previous file) and the first armed tick after a gap (dropped batches) seed
+the controller, and every tick after them is recomputed and compared. A disarmed tick needs
+no memory (the loop reset the controller), so an armed tick after it is compared too.
+
+The parameters: the ``controller`` and ``loop`` sections of the log's ``config`` metadata
+(over the defaults: a log from before a key existed, or from when an unrelated section was
+different, still loads), then ``--config`` and ``--set``; then every run-time change the
+log records in /ewb/events, each with its exact float (``set``: ``controller.kp =
+0.0003``, written with ``repr``; ``controller``: the whole parameter set as JSON, written
+when ``ewbd serve`` starts a new file), applied at the tick the loop applied it, except the
+keys ``--config``/``--set`` name (the user's value wins).
+"""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ewbd.config import EwbdConfig, build_config, default_config_text, parse_yaml, read_config_file
+from ewbd.config import _apply_set, _merge  # the loader's own merge and --set: one config schema
+from ewbd.controller import PID, ControllerParams
+from ewbd.drivers.base import DriverState, MotorDriver, TelemetrySample
+from ewbd.errors import ConfigError
+from ewbd.loop.cycle import ControlCycle
+from ewbd.report import LogReadError, load
+
+#: what replay reads from each topic (a log without one of them cannot be replayed)
+NEEDED = {
+    "/ewb/telemetry": ("force_n", "current_a", "encoder_counts", "encoder_angle_rad"),
+    "/ewb/control": ("setpoint_n", "voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated",
+                     "output_enabled"),
+    "/ewb/loop": ("tick", "lateness_us", "compute_us"),
+}
+#: the sections of the log's config that replay takes (the controller and its period)
+REPLAYED_SECTIONS = ("controller", "loop")
+_OVERRUN = re.compile(r"tick (\d+) overran: skipped (\d+) period")
+_SET = re.compile(r"^(controller\.[a-z_]+) = (.+)$")
+_STATE_OK = next(iter(DriverState))
+
+
+class LogDriver(MotorDriver):
+    """The log as the driver: ``read`` returns the current tick's recorded sample; the
+    commands written are kept in ``commanded_v``. Not a backend of `ewbd run` (not registered)."""
+
+    name = "replay"
+    on_bus = False
+
+    def __init__(self):
+        self.sample: TelemetrySample | None = None
+        self.commanded_v = 0.0
+
+    def open(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def enable(self) -> None:
+        pass
+
+    def disable(self) -> None:
+        pass
+
+    def command_voltage(self, voltage_v: float) -> None:
+        self.commanded_v = voltage_v
+
+    def read(self, now_s: float) -> TelemetrySample | None:
+        return self.sample
+
+    def sample_age_s(self, now_s: float) -> float:
+        return 0.0
+
+
+@dataclass
+class Ticks:
+    """The log's ticks, joined over /ewb/telemetry, /ewb/control and /ewb/loop by log time."""
+
+    log_time_ns: np.ndarray
+    tick: np.ndarray
+    setpoint_n: np.ndarray
+    force_n: np.ndarray
+    current_a: np.ndarray
+    encoder_counts: np.ndarray
+    encoder_angle_rad: np.ndarray
+    voltage_cmd_v: np.ndarray
+    p_term_v: np.ndarray
+    i_term_v: np.ndarray
+    d_term_v: np.ndarray
+    saturated: np.ndarray
+    output_enabled: np.ndarray
+    busy_ns: np.ndarray        # lateness + compute: when the tick had ended after its deadline
+    exit_record: np.ndarray    # the run's exit record (no lateness: a safe-state hold after the last tick)
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+
+def ticks_of(log, path: str) -> Ticks:
+    """The ticks every needed topic has (a truncated file may end with a partial tick group)."""
+    for topic, names in NEEDED.items():
+        td = log.topics.get(topic)
+        if td is None or len(td) == 0:
+            raise LogReadError(f"log file {path}: no {topic} messages (replay needs them)")
+        missing = [n for n in names if n not in td.fields]
+        if missing:
+            raise LogReadError(f"log file {path}: {topic} has no field {', '.join(missing)} (replay needs it)")
+    tel, ctl, lp = log["/ewb/telemetry"], log["/ewb/control"], log["/ewb/loop"]
+    common = np.intersect1d(np.intersect1d(tel.log_time, ctl.log_time), lp.log_time)
+    it, ic, il = (np.searchsorted(td.log_time, common) for td in (tel, ctl, lp))
+    late_raw = lp["lateness_us"][il].astype(np.float64)
+    late = np.nan_to_num(late_raw, nan=0.0)
+    comp = np.nan_to_num(lp["compute_us"][il].astype(np.float64), nan=0.0)
+    return Ticks(common.astype(np.int64), lp["tick"][il].astype(np.int64),
+                 *(ctl[n][ic] for n in ("setpoint_n",)), tel["force_n"][it], tel["current_a"][it],
+                 tel["encoder_counts"][it], tel["encoder_angle_rad"][it],
+                 *(ctl[n][ic] for n in ("voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated",
+                                        "output_enabled")),
+                 ((late + comp) * 1e3).astype(np.int64), np.isnan(late_raw))
+
+
+def log_config(log, path: str, config_file: str | None, overrides: list[str]) -> tuple[EwbdConfig, set[str]]:
+    """The run's config from the log's metadata, then --config and --set; and the controller keys
+    the user set (run-time changes of those are not applied: the user's value wins)."""
+    meta = log.metadata.get("config", {})
+    if "yaml" not in meta:
+        raise LogReadError(f"log file {path}: no 'config' metadata (replay needs the run's config)")
+    data = parse_yaml(default_config_text(), "defaults")
+    recorded = parse_yaml(meta["yaml"], f"{path}: config metadata")
+    if not isinstance(recorded, dict):
+        raise LogReadError(f"log file {path}: the 'config' metadata is not a mapping of sections")
+    # what the controller depends on: its own section and the loop's (the rate); the other sections
+    # stay the defaults, so that a log keeps replaying when keys of unrelated sections change
+    data = _merge(data, {k: v for k, v in recorded.items() if k in REPLAYED_SECTIONS})
+    user_keys: set[str] = set()
+    if config_file is not None:
+        user = parse_yaml(read_config_file(config_file), str(config_file)) or {}
+        if not isinstance(user, dict):
+            raise ConfigError(f"config file {config_file}: expected a mapping of sections (plant, controller, ...)")
+        data = _merge(data, user)
+        user_keys |= {f"controller.{k}" for k in (user.get("controller") or {})}
+    for assignment in overrides:
+        _apply_set(data, assignment)
+        user_keys.add(assignment.partition("=")[0].strip())
+    return build_config(data, f"{path} (config metadata)"), user_keys
+
+
+@dataclass
+class Change:
+    """A run-time change of the controller's parameters, as the log records it."""
+
+    log_time_ns: int
+    update: dict[str, float]
+    text: str
+
+
+def run_time_changes(log) -> list[Change]:
+    out = []
+    for e in log.events:
+        if e.name == "set":
+            m = _SET.match(e.message)
+            if m is not None:
+                out.append(Change(e.log_time_ns, {m.group(1).split(".", 1)[1]: float(m.group(2))}, e.message))
+        elif e.name == "controller":  # the parameter set a rotated file starts with
+            try:
+                params = json.loads(e.message)
+            except ValueError:
+                continue
+            if isinstance(params, dict):
+                out.append(Change(e.log_time_ns, params, "controller parameters at the start of this file"))
+    return out
+
+
+def skipped_after(log) -> dict[int, int]:
+    """Periods the loop skipped after each overrunning tick (its overrun events)."""
+    out = {}
+    for e in log.events:
+        if e.name == "overrun":
+            m = _OVERRUN.match(e.message)
+            if m is not None:
+                out[int(m.group(1))] = int(m.group(2))
+    return out
+
+
+@dataclass
+class ReplayResult:
+    log: str
+    ticks: Ticks
+    recomputed_v: np.ndarray
+    terms_v: dict[str, np.ndarray]     # p, i, d recomputed
+    compared: np.ndarray               # bool per tick: recomputed and compared (not a seed)
+    seeds: list[int]                   # tick indexes (into ``ticks``) that seeded the controller
+    gaps: list[tuple[int, int]]        # (last tick before, first tick after) of each gap
+    changes: list[dict] = field(default_factory=list)
+    overrides: list[str] = field(default_factory=list)
+    truncated: bool = False
+
+    def summary(self) -> dict:
+        c = self.compared
+        t = self.ticks
+        diff = self.recomputed_v[c] - t.voltage_cmd_v[c]
+        absd = np.abs(diff)
+        worst = int(np.flatnonzero(c)[np.argmax(absd)]) if absd.size else None
+        t0 = int(t.log_time_ns[0])
+        terms = {name: (float(np.max(np.abs(self.terms_v[name][c & t.output_enabled]
+                                             - getattr(t, f"{name}_term_v")[c & t.output_enabled])))
+                        if np.any(c & t.output_enabled) else 0.0) for name in ("p", "i", "d")}
+        return {
+            "log": self.log,
+            "ticks": len(t),
+            "samples": int(np.count_nonzero(c)),
+            "samples_armed": int(np.count_nonzero(c & t.output_enabled)),
+            "seeds": len(self.seeds),
+            "gaps": [{"after_tick": int(t.tick[a]), "before_tick": int(t.tick[b])} for a, b in self.gaps],
+            "max_abs_diff_v": float(absd.max()) if absd.size else 0.0,
+            "rms_diff_v": float(np.sqrt(np.mean(diff ** 2))) if absd.size else 0.0,
+            "ticks_differing": int(np.count_nonzero(diff != 0)),
+            "bit_exact": bool(absd.size and np.array_equal(self.recomputed_v[c], t.voltage_cmd_v[c])),
+            "max_diff_at_s": None if worst is None or absd.max() == 0 else (int(t.log_time_ns[worst]) - t0) / 1e9,
+            "terms_max_abs_diff_v": terms,
+            "run_time_changes": self.changes,
+            "overrides": self.overrides,
+            "truncated": self.truncated,
+        }
+
+
+def replay(path: str, config_file: str | None = None, overrides: list[str] | None = None) -> ReplayResult:
+    """Replay one log file; bad input (missing, not an MCAP, lacking what replay needs) is exit 2."""
+    overrides = list(overrides or [])
+    log = load(path)
+    ticks = ticks_of(log, path)
+    config, user_keys = log_config(log, path, config_file, overrides)
+    pid = PID(config.controller, config.dt_s)
+    driver = LogDriver()
+    setpoint = [0.0]
+    cycle = ControlCycle(driver, pid, lambda _t: setpoint[0])
+
+    changes = run_time_changes(log)
+    applied: list[dict] = []
+    skipped = skipped_after(log)
+    n = len(ticks)
+    lt, tk = ticks.log_time_ns, ticks.tick
+    # contiguous: the tick follows the one before (plus the periods an overrun skipped); else a gap
+    follows = np.zeros(n, dtype=bool)
+    follows[0] = tk[0] == 0  # the run's first tick: the controller as constructed, at rest
+    if n > 1:
+        expected = tk[:-1] + 1 + np.array([skipped.get(int(k), 0) for k in tk[:-1]], dtype=np.int64)
+        # the exit record is numbered after the last tick, whatever that tick skipped
+        follows[1:] = (tk[1:] == expected) | ticks.exit_record[1:]
+    gaps = [(i - 1, i) for i in np.flatnonzero(~follows).tolist() if i > 0]
+    gap_after = {a for a, _b in gaps}
+    # each change applies before the last tick that started at or before it (the loop serves requests at
+    # a tick's wake-up, before its read) -- unless a gap follows that tick and the change came after the
+    # tick had ended: then it was applied in the gap, before the seed after it
+    at: dict[int, list[Change]] = {}
+    for ch in changes:
+        i = int(np.searchsorted(lt, ch.log_time_ns, "right")) - 1
+        if i >= 0 and i in gap_after and ch.log_time_ns > lt[i] + ticks.busy_ns[i]:
+            i += 1
+        at.setdefault(max(i, 0), []).append(ch)
+
+    rec = np.zeros(n)
+    p_t, i_t, d_t = np.zeros(n), np.zeros(n), np.zeros(n)
+    compared = np.zeros(n, dtype=bool)
+    seeds: list[int] = []
+    enabled = ticks.output_enabled
+    sp, f, cur = ticks.setpoint_n, ticks.force_n, ticks.current_a
+    cnt, ang = ticks.encoder_counts, ticks.encoder_angle_rad
+    for k in range(n):
+        for ch in at.get(k, ()):
+            upd = {key: v for key, v in ch.update.items() if f"controller.{key}" not in user_keys}
+            if upd:
+                pid.retune(ControllerParams.model_validate({**pid.params.model_dump(), **upd}))
+                applied.append({"t_s": (ch.log_time_ns - int(lt[0])) / 1e9, "tick": int(tk[k]), "change": ch.text,
+                                "applied": upd})
+        setpoint[0] = float(sp[k])
+        driver.sample = TelemetrySample(lt[k] / 1e9, float(cur[k]), int(cnt[k]), float(ang[k]), float(f[k]),
+                                        _STATE_OK, 0, bool(enabled[k]))
+        armed = bool(enabled[k])
+        # every tick replayed leaves the memories known (a hold resets them); before the first tick
+        # of the file and after a gap they are not: an armed tick there seeds them from its record
+        if armed and not follows[k]:
+            pid.resume(float(sp[k]), float(f[k]), float(ticks.i_term_v[k]), float(ticks.d_term_v[k]))
+            seeds.append(k)
+            rec[k], p_t[k], i_t[k], d_t[k] = ticks.voltage_cmd_v[k], ticks.p_term_v[k], ticks.i_term_v[k], \
+                ticks.d_term_v[k]
+            continue
+        cycle.read(0.0)
+        if armed:
+            cycle.write(cycle.update(0.0))
+            p_t[k], i_t[k], d_t[k] = pid.p_term_v, pid.i_term_v, pid.d_term_v
+        else:
+            cycle.hold(0.0)
+        rec[k] = driver.commanded_v
+        compared[k] = True
+    return ReplayResult(path, ticks, rec, {"p": p_t, "i": i_t, "d": d_t}, compared, seeds, gaps, applied, overrides,
+                        log.truncated)
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"replay of {s['log']}: {s['ticks']} ticks, {s['samples']} recomputed and compared "
+             f"({s['samples_armed']} armed), {s['seeds']} seed(s), {len(s['gaps'])} gap(s)"
+             + (" (truncated file)" if s["truncated"] else "")]
+    lines.append("  config: the log's own" + (f", with {', '.join(s['overrides'])}" if s["overrides"] else ""))
+    for ch in s["run_time_changes"]:
+        lines.append(f"  run-time change at {ch['t_s']:.3f} s (tick {ch['tick']}): {ch['change']}")
+    if s["bit_exact"]:
+        lines.append("  voltage command: recomputed = recorded, bit for bit (max |difference| 0 V)")
+    else:
+        lines.append(f"  voltage command: max |recomputed - recorded| {s['max_abs_diff_v']:.6g} V"
+                     + (f" at {s['max_diff_at_s']:.3f} s" if s["max_diff_at_s"] is not None else "")
+                     + f", rms {s['rms_diff_v']:.6g} V, {s['ticks_differing']} tick(s) differ")
+    terms = s["terms_max_abs_diff_v"]
+    lines.append(f"  terms (armed ticks): max |diff| P {terms['p']:.6g} V, I {terms['i']:.6g} V, D {terms['d']:.6g} V")
+    if s["overrides"]:
+        lines.append("  (open loop: the recorded force is fed back, as the rig measured it with the old command)")
+    return "\n".join(lines)
+
+
+def plot(res: ReplayResult, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ewbd.errors import LogPathError
+    t = res.ticks
+    ts = (t.log_time_ns - t.log_time_ns[0]) / 1e9
+    fig, ax = plt.subplots(3, 1, sharex=True, figsize=(10, 7.5), constrained_layout=True)
+    ax[0].plot(ts, t.setpoint_n, "k--", lw=1, label="setpoint")
+    ax[0].plot(ts, t.force_n, lw=1.2, label="clamping force (recorded)")
+    ax[0].set_ylabel("force [N]")
+    ax[0].legend(loc="upper right")
+    ax[1].plot(ts, t.voltage_cmd_v, lw=1.2, label="recorded command")
+    ax[1].plot(ts, res.recomputed_v, lw=1, ls="--", label="recomputed (replay)")
+    ax[1].set_ylabel("voltage cmd [V]")
+    ax[1].legend(loc="upper right")
+    diff = np.where(res.compared, res.recomputed_v - t.voltage_cmd_v, np.nan)
+    ax[2].plot(ts, diff, lw=1)
+    ax[2].set_ylabel("recomputed - recorded [V]")
+    ax[2].set_xlabel("time since the first tick [s]")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+    for k in res.seeds:
+        for a in ax:
+            a.axvline(ts[k], color="grey", lw=0.8, ls=":")
+    fig.suptitle(f"ewbd replay: {Path(res.log).name}" + (f" with {', '.join(res.overrides)}" if res.overrides else ""))
+    try:
+        fig.savefig(path, dpi=110)
+    except OSError as exc:
+        raise LogPathError(f"plot file {path}: cannot write ({exc.strerror or exc})") from None
+    finally:
+        plt.close(fig)
+
+
+def cmd_replay(args) -> int:
+    from ewbd.report import check_plot_path
+    if args.plot:
+        check_plot_path(args.plot)  # before reading: a bad --plot costs nothing and writes nothing
+    res = replay(args.log, args.config, args.overrides)
+    s = res.summary()
+    if args.plot:
+        plot(res, args.plot)
+    print(json.dumps(s, indent=2) if args.json else format_summary(s))
+    return 0
+
+
+def add_parsers(sub) -> None:
+    p = sub.add_parser("replay", help="recorded telemetry and setpoints through the controller offline: "
+                                      "recomputed vs recorded commands")
+    p.add_argument("log", metavar="LOG.mcap")
+    p.add_argument("--config", metavar="FILE", help="YAML merged over the log's own config (e.g. new gains)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted key of the log's config, e.g. controller.kp=3e-4 (repeatable)")
+    p.add_argument("--json", action="store_true", help="one JSON object (samples, max_abs_diff_v, ...)")
+    p.add_argument("--plot", metavar="FILE.png", help="recorded and recomputed commands, and their difference")
+    p.set_defaults(func=cmd_replay)
+
+
+__all__ = ["LogDriver", "ReplayResult", "add_parsers", "format_summary", "replay"]
