@@ -10,13 +10,9 @@ from __future__ import annotations
 
 import json
 import re
-from pathlib import Path
-
 import cantools
-import numpy as np
 import pytest
 
-from ewbd.mcaplog.reader import read_log
 from firmware_protocol import DBC_PATH
 from tests.harness.fixtures import systemd_guest, unavailable  # noqa: F401  (fixture)
 from tests.harness.systemd import SystemdHarnessError, journal_lines
@@ -36,20 +32,14 @@ def run(systemd_guest, tmp_path_factory):  # noqa: F811
     return result
 
 
-def _control_last(path: Path) -> dict:
-    log = read_log(path)
-    assert not log.truncated, f"{path.name}: {log.truncation_error}"
-    c = log["/ewb/control"]
-    i = int(np.argmax(c.log_time))
-    return {"log": log, "voltage_cmd_v": float(c["voltage_cmd_v"][i]), "output_enabled": c["output_enabled"][i].item(),
-            "loop_state": int(c["loop_state"][i]), "armed_rows": int(np.sum(c["loop_state"] == 1)),
-            "max_setpoint_n": float(np.max(c["setpoint_n"]))}
-
-
-def _newest_log(dirpath: Path) -> Path:
-    files = sorted(dirpath.glob("ewbd-2*.mcap"))  # names carry the UTC start time
-    assert files, f"no MCAP in {dirpath}"
-    return files[-1]
+def _newest_log(run, logs_dir: str) -> dict:
+    """The newest MCAP of a copy of /var/log/ewbd as the installed ewbd's own reader saw it in the
+    guest (tests/harness/systemd/last_control.py): complete?, the last /ewb/control message."""
+    rows = [json.loads(line) for line in run.text(f"{logs_dir}/control.json").splitlines()]
+    assert rows, run.text(f"{logs_dir}/control.err")
+    newest = max(rows, key=lambda r: r["file"])  # names carry the UTC start time
+    assert not newest["truncated"], newest
+    return newest
 
 
 def test_installed_as_the_readme_says(run):
@@ -145,9 +135,9 @@ def test_stop_ends_in_the_safe_state_within_timeout_stop_sec(run):
     last = _driver_commands(run)[-1]
     assert last["Cmd_Voltage"] == 0 and last["Cmd_OutputEnable"] == 0, last
     # in the log: complete (footer), armed at 2 kN before, and the last command is the safe state
-    final = _control_last(_newest_log(run.out / "logs-stop"))
-    assert final["armed_rows"] > 0 and final["max_setpoint_n"] == FORCE_N
-    assert final["voltage_cmd_v"] == 0 and final["output_enabled"] is False, final
+    final = _newest_log(run, "logs-stop")
+    assert final["armed_messages"] > 0 and final["max_setpoint_n"] == FORCE_N, final
+    assert final["last"]["voltage_cmd_v"] == 0 and final["last"]["output_enabled"] is False, final
 
 
 def test_log_rotation_and_retention_in_the_sandbox(run):
@@ -201,9 +191,9 @@ def test_can0_removed_stops_the_service_in_the_safe_state(run):
     journal = run.text("journal-del")
     assert journal_lines(journal, r"Stopp(ing|ed) ewbd(-firmware-sim)?\.service"), journal
     assert not journal_lines(journal, r"ewbd\.service: Scheduled restart job"), journal  # no restart without can0
-    final = _control_last(_newest_log(run.out / "logs-del"))
-    assert final["armed_rows"] > 0 and final["max_setpoint_n"] == FORCE_DEL_N
-    assert final["voltage_cmd_v"] == 0 and final["output_enabled"] is False, final
+    final = _newest_log(run, "logs-del")
+    assert final["armed_messages"] > 0 and final["max_setpoint_n"] == FORCE_DEL_N, final
+    assert final["last"]["voltage_cmd_v"] == 0 and final["last"]["output_enabled"] is False, final
 
 
 def test_can0_back_and_starting_again_works(run):

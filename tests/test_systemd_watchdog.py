@@ -13,10 +13,8 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
-from ewbd.mcaplog.reader import read_log
 from tests.harness.fixtures import systemd_guest, unavailable  # noqa: F401  (fixture)
 from tests.harness.systemd import SystemdHarnessError, journal_lines
 
@@ -79,11 +77,10 @@ def test_systemd_restarts_it_disarmed_and_says_why(run):
     assert run.text("last-exit").split()[0] == "watchdog"                   # for the next instance to read
     new_pid = show["MainPID"]
     assert journal_lines(journal, rf"\[{new_pid}\]: .*state: disarmed: loop started"), journal
-    # the killed instance's log: readable, armed before the stall (a killed writer: no footer needed)
-    logs = sorted((run.out / "logs-restart").glob("ewbd-2*.mcap"))
-    assert len(logs) >= 2, logs
-    armed = [p for p in logs if np.any(read_log(p)["/ewb/control"]["loop_state"] == 1)]
-    assert armed, "no log of the armed instance"
+    # the killed instance's log: readable, armed before the stall (a killed writer: no footer required)
+    logs = [json.loads(line) for line in run.text("logs-restart/control.json").splitlines()]
+    assert len(logs) >= 2, logs                                             # read by the installed ewbd
+    assert any(r.get("armed_messages") for r in logs), logs               # (the new instance's log may hold no chunk yet)
 
 
 def test_the_start_limit_leaves_it_failed(run):

@@ -18,7 +18,7 @@
 # systemd, so udev reports them and sys-subsystem-net-devices-can0.device is plugged; the units
 # the host itself enables under /etc/systemd/system/*.wants masked (they are the host's, not the
 # test's), and /tmp kept (Debian's tmpfiles would empty it).
-# Knobs: SD_IFACES, SD_TIMEOUT (180 s), SD_MEM (1G), SD_UML_CACHE, SD_CONSOLE=1 (guest console
+# Knobs: SD_IFACES, SD_TIMEOUT (180 s), SD_MEM (1G), SD_UML_CACHE, SD_NICE (-10), SD_CONSOLE=1 (guest console
 # into RUN_DIR/console.log at loglevel 6).
 set -uo pipefail
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
@@ -100,7 +100,11 @@ MASK="getty@.service serial-getty@.service console-getty.service autovt@.service
  e2scrub_all.timer fstrim.timer man-db.timer postgresql.service"
 ifs=${SD_IFACES-can0}
 date +%s.%N > "$RUN/t_start"
-timeout -k 5 "${SD_TIMEOUT:-180}" env LD_LIBRARY_PATH="$CACHE/lib" "$CACHE/linux.uml" \
+# The guest runs a 200 Hz closed loop and systemd's 2 s watchdog on ONE host CPU: on a loaded host
+# (load 7 on 2 cores measured here) it was descheduled for 0.5-2 s at a time, long enough for
+# faults and watchdog kills nobody asked for. SD_NICE (default -10; 0 = off) gives it the CPU.
+NICE=${SD_NICE--10}; [ "$(id -u)" = 0 ] || NICE=0
+timeout -k 5 "${SD_TIMEOUT:-180}" nice -n "$NICE" env LD_LIBRARY_PATH="$CACHE/lib" "$CACHE/linux.uml" \
   umid="ewsd$$" uml_dir="$RUN" mem="${SD_MEM:-1G}" \
   root=/dev/root rootfstype=hostfs rootflags=/ ro ${SD_CONSOLE:+loglevel=6} ${SD_CONSOLE:-quiet} \
   initcall_blacklist=raid6_init,raid6_select_algo seccomp=auto \

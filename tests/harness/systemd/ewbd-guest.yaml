@@ -11,9 +11,11 @@ loop:
   realtime:
     cpu_affinity: [0]            # the guest's only CPU (the example's [1] does not exist there)
 can:
-  # rig: 0.005 / 0.1 / 0.02 (the board's command watchdog). The vcan tests use 0.25 / 0.5 / 0.25;
-  # under systemd the guest also runs journald, udev and networkd beside the two Python processes,
-  # and a 262 ms telemetry gap was measured there while armed: twice that here
+  # rig: 0.005 / 0.1 / 0.02 (the board's command watchdog); the vcan tests use 0.25 / 0.5 / 0.25.
+  # Under systemd the guest also runs journald, udev and networkd, and when the host is loaded the
+  # whole guest is descheduled: telemetry gaps of 262 ms and 502 ms were measured here while armed.
+  # Not more than this: with a 1 s telemetry timeout the PID integrated over a frozen force for
+  # up to 1 s and the motor speed limit tripped (-825 rad/s) when the telemetry came back.
   telemetry_timeout_s: 0.5
   heartbeat_timeout_s: 1.0
   heartbeat_wait_s: 20.0         # python starts slowly in the guest: the firmware-sim's first heartbeat

@@ -26,4 +26,9 @@ arm_as() {
 }
 # status_until TIMEOUT_S EXPR: the daemon's status (as root, through the socket) until EXPR holds
 status_until() { "$PY" "$HARNESS/poll_status.py" "$@"; }
-copy_logs() { mkdir -p "$OUT/$1"; cp -p /var/log/ewbd/*.mcap "$OUT/$1/" 2>/dev/null; ls -l --time-style=+%s /var/log/ewbd > "$OUT/$1/ls.txt" 2>&1; }
+# copy_logs DIR: the MCAP files of /var/log/ewbd into $OUT/DIR, and control.json: each file as
+# the installed ewbd reads it (last_control.py)
+copy_logs() {
+  mkdir -p "$OUT/$1"; cp -p /var/log/ewbd/*.mcap "$OUT/$1/" 2>/dev/null; ls -l --time-style=+%s /var/log/ewbd > "$OUT/$1/ls.txt" 2>&1
+  "$PY" "$HARNESS/last_control.py" /var/log/ewbd/ewbd-2*.mcap > "$OUT/$1/control.json" 2> "$OUT/$1/control.err"
+}

@@ -35,13 +35,6 @@ rec rotate runuser -u alice -- "$EWBCTL" log rotate
 wait_until 30 bash -c "[ ! -e $OLD ] && [ \$(ls /var/log/ewbd/ewbd-2*.mcap | wc -l) -ge 2 ]"
 rec logs-after-rotate ls -l --time-style=+%s /var/log/ewbd
 
-# --- arm, then a setpoint (issue 9: a setpoint is refused while disarmed; after arm it is 0 N)
-rec arm arm_as alice
-rec setpoint runuser -u alice -- "$EWBCTL" setpoint 2000
-rec force status_until 40 "state == 'armed' and force_n is not None and abs(force_n - 2000) < 40"
-sleep 1   # a second of STATUS= updates with the setpoint in them
-rec status-armed systemctl status ewbd.service --no-pager -l -n 0
-
 # --- security: the running unit vs the offline check of the same file
 rec security-online systemd-analyze security ewbd.service --no-pager
 rec security-offline systemd-analyze security --offline=yes --no-pager /etc/systemd/system/ewbd.service
@@ -54,6 +47,15 @@ rec iplink-vcan0 ip -d link show vcan0
 rec networkctl-can0 networkctl status can0 --no-pager
 rec iplink-can0 ip -d link show can0
 rec verify systemd-analyze verify /etc/systemd/system/ewbd.service /etc/systemd/system/ewbd-firmware-sim.service
+
+# --- arm, then a setpoint (issue 9: a setpoint is refused while disarmed; after arm it is 0 N).
+#     Armed only briefly before the stop: a loaded host deschedules the whole guest for up to
+#     ~0.5 s, and a stall that long while armed is (rightly) a fault.
+rec arm arm_as alice
+rec setpoint runuser -u alice -- "$EWBCTL" setpoint 2000
+rec force status_until 40 "state == 'armed' and force_n is not None and abs(force_n - 2000) < 40"
+wait_until 10 bash -c "systemctl status ewbd.service --no-pager -n 0 | grep -q 'armed; .*setpoint 2000 N'"
+rec status-armed systemctl status ewbd.service --no-pager -l -n 0
 
 # --- stop while armed at 2 kN: the bus during it, the time it takes, how it ended
 candump -L can0,100:7FF > "$OUT/stop-bus.log" 2>/dev/null & CD=$!

@@ -18,7 +18,7 @@ rec cursor journalctl -b -n 0 --show-cursor --no-pager
 # the process lives and answers on its socket while its tick count stands still: sampled from
 # before the stall until the restart
 "$PY" "$HARNESS/probe_loop.py" "$PID1" "$OUT/probe" & PROBE=$!
-wait_until 20 test -s "$OUT/probe"
+wait_until 20 bash -c "[ \$(wc -l < '$OUT/probe') -ge 5 ]"   # a few samples of a ticking loop first
 rec stall-time bash -c 'date +%s.%N; systemctl kill -s SIGUSR1 --kill-whom=main ewbd.service'
 wait_until 60 bash -c "[ \"\$(systemctl show -p MainPID --value ewbd.service)\" != $PID1 ] && [ \"\$(systemctl show -p ActiveState --value ewbd.service)\" = active ]"
 kill $PROBE
