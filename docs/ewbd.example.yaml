@@ -27,10 +27,15 @@ service:
   socket_mode: "0660"
   socket_group: null             # null: the service's own group (Group=ewbd in the unit)
   max_setpoint_n: 10217.0        # setpoint/profile forces outside are refused
-  settable:                      # `ewbctl set KEY VALUE`, within [min, max]
-    controller.kp: [0.0, 1.0e-3]
-    controller.ki: [0.0, 2.0e-3]
-    controller.kd: [0.0, 1.0e-4]
+  settable:                      # `ewbctl set KEY VALUE` / `ewbctl gains FILE`, within [min, max]
+    controller.kp: [0.0, 3.0e-3]
+    controller.ki: [0.0, 2.0e-2]
+    controller.kd: [0.0, 3.0e-4]
+    controller.tf: [1.0e-3, 0.2]
+    controller.setpoint_weight: [0.0, 1.5]
+    controller.output_min_v: [-12.0, 0.0]
+    controller.output_max_v: [0.0, 12.0]
+    controller.tracking_time_s: [1.0e-4, 10.0]
   log_rotate_minutes: 60         # a new MCAP every hour ...
   log_rotate_mb: 512             # ... or at this size, whichever first
   log_keep_days: 30              # older MCAP files in logging.directory are deleted
@@ -38,4 +43,4 @@ service:
 
 # Tuned gains: `ewbd tune --write tuned.yaml` writes a controller: section to merge here (README:
 # Controller tuning), e.g. docs/tuning/robust-mu-0.35-0.45.yaml (robust over mu 0.35..0.45). Its ki
-# (2.45e-3) is above the service.settable range above: widen it before applying it with ewbctl set.
+# (2.45e-3) is within the service.settable range above: apply it with `ewbctl gains FILE.yaml`.

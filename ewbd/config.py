@@ -87,7 +87,8 @@ class SafetyParams(BaseModel):
 
 
 SETTABLE_KEYS = ("controller.kp", "controller.ki", "controller.kd", "controller.tf",
-                 "controller.output_min_v", "controller.output_max_v", "controller.setpoint_weight")
+                 "controller.output_min_v", "controller.output_max_v", "controller.setpoint_weight",
+                 "controller.tracking_time_s")
 
 
 class ServiceParams(BaseModel):

@@ -98,10 +98,15 @@ service:                         # `ewbd serve` (systemd/ewbd.service), driven w
   max_setpoint_n: 10217.0        # setpoints and profile forces outside are refused
   max_profile_points: 100000
   max_profile_duration_s: 3600.0
-  settable:                      # `ewbctl set KEY VALUE`, only within [min, max]
-    controller.kp: [0.0, 1.0e-3]
-    controller.ki: [0.0, 2.0e-3]
-    controller.kd: [0.0, 1.0e-4]
+  settable:                      # `ewbctl set KEY VALUE` and `ewbctl gains FILE`, only within [min, max]
+    controller.kp: [0.0, 3.0e-3]   # (wide enough for a robust tuning: ewbd tune's bounds)
+    controller.ki: [0.0, 2.0e-2]
+    controller.kd: [0.0, 3.0e-4]
+    controller.tf: [1.0e-3, 0.2]
+    controller.setpoint_weight: [0.0, 1.5]
+    controller.output_min_v: [-12.0, 0.0]
+    controller.output_max_v: [0.0, 12.0]
+    controller.tracking_time_s: [1.0e-4, 10.0]
   log_rotate_minutes: 60.0       # a new MCAP every hour ...
   log_rotate_mb: 512.0           # ... or at this size, whichever first (and on `ewbctl log rotate`)
   log_keep_days: 30.0            # older MCAP files in logging.directory are deleted ...

@@ -124,6 +124,25 @@ def profile_arg(spec: str) -> object:
     return {"points": points, "name": Path(spec).name}
 
 
+def gains_arg(path: str) -> dict:
+    """The ``controller:`` section of a YAML file (e.g. what ``ewbd tune --write`` wrote), read
+    and checked here (the daemon never opens a client's path); the daemon validates the values."""
+    from ewbd.config import parse_yaml
+    from ewbd.errors import EwbdError
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ClientError(f"gains file {path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    try:
+        data = parse_yaml(text, path)
+    except EwbdError as exc:
+        raise ClientError(str(exc)) from None
+    section = data.get("controller") if isinstance(data, dict) else None
+    if not isinstance(section, dict) or not section:
+        raise ClientError(f"gains file {path}: no controller: section (expected controller: {{kp: ..., ...}})")
+    return section
+
+
 def build_request(args) -> dict:
     c = args.command
     if c == "setpoint":
@@ -134,6 +153,8 @@ def build_request(args) -> dict:
         return {"cmd": "log_rotate"}
     if c == "set":
         return {"cmd": "set", "key": args.key, "value": args.value}
+    if c == "gains":
+        return {"cmd": "gains", "controller": gains_arg(args.file)}
     return {"cmd": c}
 
 
@@ -210,6 +231,8 @@ def _parser() -> argparse.ArgumentParser:
     st = sub.add_parser("set", help="change a run-time value within its configured bounds")
     st.add_argument("key", help="e.g. controller.kp")
     st.add_argument("value", type=_finite)
+    g = sub.add_parser("gains", help="apply a whole controller: section between ticks, bumplessly")
+    g.add_argument("file", metavar="FILE.yaml", help="a YAML file with a controller: section (ewbd tune --write)")
     return p
 
 

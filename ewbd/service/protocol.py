@@ -9,6 +9,9 @@ Requests (``id`` is optional on every request and echoed in the reply)::
     {"cmd": "run", "profile": "step:5000@0.2"}                 # or "programme"
     {"cmd": "run", "profile": {"points": [[0, 0], [0.1, 5000]], "name": "ramp.yaml"}}
     {"cmd": "set", "key": "controller.kp", "value": 2.5e-4}    # only keys in limits.settable
+    {"cmd": "gains", "controller": {"kp": 8.6e-4, "ki": 2.45e-3, "anti_windup": "clamping"}}
+                                                               # a controller section: numbers within
+                                                               # limits.settable, choices as the schema has them
 
 Replies: ``{"ok": true, ...}`` or ``{"ok": false, "error": "one line"}``.
 
@@ -21,6 +24,9 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
+from typing import Literal, get_origin
+
+from ewbd.controller import ControllerParams
 from ewbd.errors import ProfileError
 from ewbd.profiles import REFERENCE_FULL_FORCE_N, Profile, parse_profile, table_from_data
 
@@ -55,6 +61,7 @@ class Command:
     value: float | None = None  # setpoint [N], or the new value for `set`
     profile: Profile | None = None  # run
     key: str | None = None  # set
+    controller: Mapping[str, object] | None = None  # gains: controller key -> new value
 
 
 # command -> allowed keys besides "cmd" and "id"
@@ -62,8 +69,11 @@ COMMANDS: dict[str, frozenset[str]] = {
     "status": frozenset(), "arm": frozenset(), "disarm": frozenset(), "reset": frozenset(),
     "stop": frozenset(), "log_rotate": frozenset(), "estop": frozenset(),
     "setpoint": frozenset({"value"}), "run": frozenset({"profile"}), "set": frozenset({"key", "value"}),
+    "gains": frozenset({"controller"}),
 }
-_REQUIRED = {"setpoint": ("value",), "run": ("profile",), "set": ("key", "value")}
+_REQUIRED = {"setpoint": ("value",), "run": ("profile",), "set": ("key", "value"), "gains": ("controller",)}
+#: controller keys whose value is a choice (the schema checks it), not a number within bounds
+_CHOICE_KEYS = frozenset(k for k, f in ControllerParams.model_fields.items() if get_origin(f.annotation) is Literal)
 
 
 def error_reply(message: str, req_id: object = None) -> dict:
@@ -130,6 +140,35 @@ def check_profile_forces(prof: Profile, limits) -> None:
         _check_force(x, limits, f"profile {prof.name}: force")
 
 
+def _gains(section: object, limits) -> dict[str, object]:
+    """A controller section: every key a controller key; numbers finite and within the
+    service's settable bounds (a key without bounds is not settable); choices passed on
+    for the schema to check with the whole section."""
+    if not isinstance(section, dict) or not section:
+        raise RequestError("gains: expected a non-empty mapping of controller keys (a controller: section)")
+    settable = limits.settable or {}
+    out: dict[str, object] = {}
+    for key, value in section.items():
+        if not isinstance(key, str) or key not in ControllerParams.model_fields:
+            raise RequestError(f"gains: unknown controller key {str(key)[:40]!r} "
+                               f"(keys: {', '.join(ControllerParams.model_fields)})")
+        if key in _CHOICE_KEYS:
+            if not isinstance(value, str) or len(value) > MAX_NAME_CHARS:
+                raise RequestError(f"gains {key}: expected one of the schema's choices, got {str(value)[:40]!r}")
+            out[key] = value
+            continue
+        bounds = settable.get(f"controller.{key}")
+        if bounds is None:
+            raise RequestError(f"gains {key}: not settable at run time (service.settable has no bounds for "
+                               f"controller.{key})")
+        x = _number(value, f"gains {key}")
+        lo, hi = (float(b) for b in bounds)
+        if not lo <= x <= hi:
+            raise RequestError(f"gains {key} {x:g}: outside [{lo:g}, {hi:g}] (service.settable)")
+        out[key] = x
+    return out
+
+
 def validate_request(req: dict, limits) -> Command:
     """The request as a ``Command``, or ``RequestError`` naming what is wrong. Pure: no side effects."""
     if not isinstance(req, dict):
@@ -170,4 +209,6 @@ def validate_request(req: dict, limits) -> Command:
         if not lo <= x <= hi:
             raise RequestError(f"set {key} {x:g}: outside [{lo:g}, {hi:g}]")
         return Command("set", value=x, key=key)
+    if cmd == "gains":
+        return Command("gains", controller=_gains(req["controller"], limits))
     return Command(cmd)

@@ -21,7 +21,9 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from ewbd.controller import PID
+from pydantic import ValidationError
+
+from ewbd.controller import PID, ControllerParams
 from ewbd.daemon import EarlySignals, make_runner, new_logger, open_backend, run_threaded, safe_close
 from ewbd.errors import LogPathError
 from ewbd.loop.runner import INFO, WARNING, LogSink
@@ -230,17 +232,32 @@ class Service:
             self.source.cancel()
             runner.event(now_s, INFO, "profile", "stopped: setpoint 0 N")
             return {"ok": True, "setpoint_n": 0.0}
-        if name == "set":
-            section, key = cmd.key.split(".", 1)
-            params = runner.pid.params.model_copy(update={key: float(cmd.value)})
-            type(params).model_validate(params.model_dump())  # the section's own rules still hold
-            runner.pid.retune(params)
-            # the next log file's config metadata shows the effective value, exactly
+        if name in ("set", "gains"):
+            changes = cmd.controller if name == "gains" else {cmd.key.split(".", 1)[1]: float(cmd.value)}
+            try:  # the whole section's own rules still hold (limits ordered, tf with forward Euler, ...)
+                params = ControllerParams.model_validate({**runner.pid.params.model_dump(), **changes})
+            except ValidationError as exc:
+                err = exc.errors()[0]
+                where = ".".join(str(p) for p in err["loc"]) or "controller"
+                return {"ok": False, "error": f"{name} refused: {where}: {err['msg']}"}
+            self._retune(runner, params)
+            # the next log file's config metadata shows the effective values, exactly
             self.raw = copy.deepcopy(self.raw)
-            self.raw.setdefault(section, {})[key] = float(cmd.value)
-            runner.event(now_s, WARNING, "set", f"{cmd.key} = {float(cmd.value)!r}")
-            return {"ok": True, cmd.key: cmd.value}
+            self.raw.setdefault("controller", {}).update(changes)
+            text = ", ".join(f"controller.{k} = {v!r}" for k, v in changes.items())
+            runner.event(now_s, WARNING, name, text)
+            return {"ok": True, **{f"controller.{k}": v for k, v in changes.items()}}
         return {"ok": False, "error": f"unknown command {name}"}
+
+    @staticmethod
+    def _retune(runner, params) -> None:
+        """New controller parameters between two ticks, bumplessly: the coefficients change and,
+        while armed, the memories are set so that the next output continues from the last one
+        (a new kp with a setpoint weight < 1 would otherwise step the P term)."""
+        pid, s = runner.pid, runner.cycle.sample
+        pid.retune(params)
+        if runner.safety.state is LoopState.ARMED and s is not None:
+            pid.initialize(runner.cycle.setpoint_n, s.force_n, pid.voltage_cmd_v)
 
     # ------------------------------------------------------------------ supervisor
     def _describe(self) -> str:
