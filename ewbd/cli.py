@@ -103,6 +103,9 @@ def _remove_empty(dirs: list[Path]) -> None:
 def cmd_run(args) -> int:
     from datetime import datetime, timezone
 
+    if args.log != "none":  # its interpreter and imports overlap ours (config, backend); unused if refused
+        from ewbd.mcaplog._spawn import start_ahead
+        start_ahead()
     from ewbd import daemon
     from ewbd.errors import RunFaulted
     from ewbd.profiles import parse_profile

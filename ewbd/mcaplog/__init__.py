@@ -1,6 +1,16 @@
-"""MCAP logging for ewbd: a writer process fed binary tick batches by the control loop."""
-from .errors import LogPathError
-from .records import TICK_FIELDS, TICK_STRUCT, pack_tick
-from .writer import LoggerStats, McapLogger
+"""MCAP logging for ewbd: a writer process fed binary tick batches by the control loop.
 
-__all__ = ["LogPathError", "LoggerStats", "McapLogger", "TICK_FIELDS", "TICK_STRUCT", "pack_tick"]
+The names below are imported on first use, so that ``ewbd.mcaplog._spawn`` (standard library
+only) can start the writer process before numpy is imported.
+"""
+from importlib import import_module
+
+_EXPORTS = {"LogPathError": ".errors", "LoggerStats": ".writer", "McapLogger": ".writer",
+            "TICK_FIELDS": ".records", "TICK_STRUCT": ".records", "pack_tick": ".records"}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(import_module(_EXPORTS[name], __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -74,12 +74,19 @@ class TickEncoder:
         self.group_dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": base})
         self.chan_ids = np.array([c for c, _s in channels], dtype=np.uint16)
         self._rel_in_group = np.array([s - MSG_HEADER_SIZE for s, _n in self.body_slices], dtype=np.int64)
+        self._buf: np.ndarray | None = None
+
+    def _buffer(self, n: int) -> np.ndarray:
+        """A reused group array of at least n rows with the constant fields set once (zeroed padding)."""
+        if self._buf is None or len(self._buf) < n:
+            self._buf = np.zeros(max(n, 2 * len(self._buf) if self._buf is not None else n), dtype=self.group_dtype)
+            for name, value in self._const:
+                self._buf[name] = value
+        return self._buf[:n]
 
     def encode_ticks(self, batch: np.ndarray) -> np.ndarray:
-        """The tick group records of a structured tick batch (TICK_DTYPE)."""
-        out = np.empty(len(batch), dtype=self.group_dtype)
-        for name, value in self._const:
-            out[name] = value
+        """The tick group records of a structured tick batch (TICK_DTYPE); valid until the next call."""
+        out = self._buffer(len(batch))
         for j in range(self.n_topics):
             out[f"{j}.seq"] = batch["tick"] & 0xFFFFFFFF
             out[f"{j}.log"] = batch["log_time_ns"]

@@ -34,7 +34,7 @@ LIBRARY = "ewbd.mcaplog"
 #: the tick fields `ewbd run` hands back in memory for its step table (ewbd.report.signals reads these)
 KEPT_FIELDS = ("log_time_ns", "sample_time_ns", "setpoint_n", "force_n", "voltage_cmd_v", "current_a", "saturated",
                "encoder_angle_rad", "loop_state", "output_enabled", "lateness_us", "omega_m_radps")
-KEEP_TICKS_MAX = 600_000  # ~50 MB of columns; a longer run's step table is read back from its file
+KEEP_TICKS_MAX = 300_000  # 5 min at 1 kHz, ~60 MB of packed ticks; a longer run's step table is read from its file
 
 
 WRITER_NICE = 10  # CFS weight ~1/10 of the loop's; see lower_priority
@@ -56,27 +56,27 @@ def lower_priority() -> str | None:
 
 
 class _KeptColumns:
-    """The columns of KEPT_FIELDS for every tick written, up to KEEP_TICKS_MAX (then none)."""
+    """The ticks written (their packed batches), up to KEEP_TICKS_MAX (then none): at the end the
+    columns of KEPT_FIELDS, extracted once for all."""
 
     def __init__(self, enabled: bool):
-        self.parts: list[np.ndarray] | None = [] if enabled else None
+        self.parts: list[bytes] | None = [] if enabled else None
         self.n = 0
         self.events: list[tuple[int, int, str, str]] = []
 
-    def add(self, blob) -> None:
+    def add(self, blob: bytes) -> None:
         if self.parts is None:
             return
-        batch = np.frombuffer(blob, dtype=TICK_DTYPE)
-        self.n += len(batch)
+        self.n += len(blob) // TICK_SIZE
         if self.n > KEEP_TICKS_MAX:
             self.parts = None
             return
-        self.parts.append(batch[list(KEPT_FIELDS)].copy())
+        self.parts.append(blob)
 
     def result(self) -> dict | None:
         if self.parts is None:
             return None
-        rows = np.concatenate(self.parts) if self.parts else np.zeros(0, TICK_DTYPE[list(KEPT_FIELDS)])
+        rows = np.frombuffer(b"".join(self.parts), dtype=TICK_DTYPE)
         return {"columns": {f: np.ascontiguousarray(rows[f]) for f in KEPT_FIELDS}, "events": self.events}
 
 
@@ -180,7 +180,8 @@ class _FastPath:
 def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    priority_note = lower_priority()
+    # a real-time run's writer must not compete with the loop; a --fast run's loop waits for it instead
+    priority_note = lower_priority() if cfg.get("lower_priority") else None
     from mcap.writer import CompressionType, Writer
 
     hooks = cfg.get("test_hooks") or {}
@@ -347,13 +348,20 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
 
 
 def main() -> None:
+    """Entry of the writer process (ewbd.mcaplog._spawn): everything is imported by now; wait for
+    the configuration on stdin (EOF: the run was refused, nothing to write)."""
     import pickle
     import sys
     from multiprocessing.connection import Connection
 
+    import mcap.writer  # noqa: F401  (imported before the configuration arrives: start-up overlaps the parent's)
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    cfg = pickle.loads(sys.stdin.buffer.read())
+    data = sys.stdin.buffer.read()
+    if not data:
+        return
+    cfg = pickle.loads(data)
     status = Connection(cfg["status_fd"], readable=False)
     writer_main(cfg, cfg["doorbell_fd"], status)
 

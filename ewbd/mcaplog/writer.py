@@ -8,10 +8,8 @@ from __future__ import annotations
 import atexit
 import mmap
 import os
-import pickle
 import struct
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -20,7 +18,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
 
-from . import _ring
+from . import _ring, _spawn
 from .errors import LogPathError
 from .records import TICK_SIZE, TICK_STRUCT
 
@@ -140,8 +138,7 @@ class McapLogger:
         atexit.register(_atexit_hook, weakref.ref(self))
 
     def _spawn(self) -> None:
-        # A plain subprocess (not multiprocessing "spawn"/"fork"): no fork of a threaded
-        # parent, and no re-import of the caller's __main__ module.
+        """The shared-memory ring, then the writer process (ewbd.mcaplog._spawn) configured with it."""
         size = _ring.shm_size(self.n_slots, self.slot_size)
         shm_dir = "/dev/shm" if os.path.isdir("/dev/shm") else None
         fd, shm_path = tempfile.mkstemp(prefix="ewbd-mcaplog-", dir=shm_dir)
@@ -151,10 +148,6 @@ class McapLogger:
         finally:
             os.close(fd)
         self._mv = memoryview(self._mm)
-        db_r, db_w = os.pipe()
-        st_r, st_w = os.pipe()
-        os.set_inheritable(db_r, True)
-        os.set_inheritable(st_w, True)
         cfg = {
             "path": str(self.path),
             "shm_path": shm_path,
@@ -169,27 +162,19 @@ class McapLogger:
             "test_hooks": self._hooks,
             "public_api_only": self._public_api_only,
             "keep_columns": self.keep_columns,
-            "doorbell_fd": db_r,
-            "status_fd": st_w,
+            "lower_priority": not self.blocking,  # blocking = --fast: nothing to protect, the loop waits
         }
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        status = Connection(st_r, writable=False)
-        proc = None
         try:
-            proc = subprocess.Popen(
-                [sys.executable, "-P", "-m", "ewbd.mcaplog._proc"],  # -P: not the cwd first on sys.path
-                stdin=subprocess.PIPE,
-                pass_fds=(db_r, st_w),
-                env=env,
-                close_fds=True,
-            )
-            os.close(db_r)
-            os.close(st_w)
-            db_r = st_w = -1
-            proc.stdin.write(pickle.dumps(cfg))
-            proc.stdin.close()
+            wp = _spawn.take()
+        except BaseException:
+            self._mv.release()
+            self._mm.close()
+            os.unlink(shm_path)
+            raise
+        proc, db_w = wp.proc, wp.doorbell_w
+        status = Connection(wp.status_r, writable=False)
+        try:
+            wp.configure(cfg)
             if not status.poll(60.0):
                 raise LogPathError("MCAP writer process did not start")
             try:
@@ -201,11 +186,9 @@ class McapLogger:
                 proc.wait(5)
                 raise LogPathError(f"cannot start MCAP writer for {self.path}: {msg[1]}")
         except BaseException:
-            for x in (db_r, st_w, db_w):
-                if x >= 0:
-                    os.close(x)
+            os.close(db_w)
             status.close()
-            if proc is not None and proc.poll() is None:
+            if proc.poll() is None:
                 proc.kill()
                 proc.wait(5)
             self._mv.release()

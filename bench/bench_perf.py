@@ -1,0 +1,295 @@
+"""Issue 12's figures, side by side in one run: alternating pairs, medians (not timed tests).
+
+    .venv/bin/python bench/bench_perf.py                       # everything, ~6 min
+    .venv/bin/python bench/bench_perf.py --only fast report    # the fast path only
+    .venv/bin/python bench/bench_perf.py --before /tmp/ewbd-before   # also the tree before, pair by pair
+    .venv/bin/python bench/bench_perf.py --json out.json
+
+Sections (each pair run one after the other, never at the same time; --pairs N, default 5):
+
+* ``rt``: per rate (--rates, default 1000 2000) and policy, pairs of ``cyclictest -t 1 -m -i P
+  -l N`` (helpers of bench/bench_loop.py: timer slack 1 ns like ewbd's loop thread,
+  --default-system) and ``ewbd run --profile programme --duration S --rate R --log FILE
+  --json`` (SCHED_FIFO: ``--set loop.realtime.sched_fifo_priority=80 --set
+  loop.realtime.mlockall=true`` against ``cyclictest --policy=fifo -p 80``; SCHED_OTHER: the
+  defaults against ``--policy=other``).  Per pair: lateness p99 of each (ewbd's from its summary,
+  cyclictest's from its 1 us histogram), the ratio, ewbd's overrun rate (overruns per executed
+  tick) beside the share of cyclictest's samples beyond one period, ewbd's compute p99, and the
+  CPU the loop thread and the writer process used over the run (from /proc: utime+stime of the
+  ``ewbd-loop`` thread and of the writer child, sampled 1 s in and just before the end, as a
+  share of one core; the loop's includes its spin).  Load average beside each pair.
+* ``fast``: pairs of whole processes, wall time around the subprocess as a user sees it:
+  ``ewbd run --fast --profile programme --log FILE`` (30.5 s simulated), and the margin
+  ``--duration 20.5`` minus ``--duration 0.5`` (20 s simulated per difference).
+* ``startup``: ``ewbd run --duration 0.5 --log FILE --json`` in real time: from the launch to
+  the first tick's log time (its deadline, on the wall clock), read back from the log.
+* ``report``: ``ewbd report LOG`` of a 30.5 s log (the fast mode's programme log) as a whole
+  process; and the same with the log cut in half (the decoding fallback of a truncated file).
+* ``size``: MCAP bytes per second of a real-time 1 kHz run (from the ``rt`` FIFO pairs).
+
+With ``--before DIR`` (a checkout of the tree before, e.g. ``git worktree add DIR REV`` or
+``git archive REV | tar -x -C DIR``) each pair of ``fast``/``startup``/``report`` gets a third
+run, of DIR's ewbd on the same machine right after (PYTHONPATH=DIR, the same venv).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_loop import run_cyclictest  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def ewbd_cmd() -> list[str]:
+    return [sys.executable, "-m", "ewbd"]
+
+
+def env_for(tree: Path | None) -> dict:
+    env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+def load() -> str:
+    return "/".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+# ------------------------------------------------------------------ CPU of threads and children
+def _stat_cpu_s(path: str) -> float:
+    with open(path) as f:
+        st = f.read()
+    fields = st[st.rindex(")") + 2:].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime (fields 14, 15)
+
+
+def _comm(path: str) -> str:
+    try:
+        with open(path) as f:
+            return f.read().strip()
+    except OSError:
+        return ""
+
+
+def _cpu_snapshot(pid: int) -> dict[str, float]:
+    """CPU seconds of the ewbd-loop thread, of the whole ewbd process, and of its child processes."""
+    out = {"loop": 0.0, "process": 0.0, "writer": 0.0}
+    try:
+        out["process"] = _stat_cpu_s(f"/proc/{pid}/stat")
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            if _comm(f"/proc/{pid}/task/{tid}/comm") == "ewbd-loop":
+                out["loop"] = _stat_cpu_s(f"/proc/{pid}/task/{tid}/stat")
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            for child in f.read().split():
+                out["writer"] += _stat_cpu_s(f"/proc/{child}/stat")
+    except (OSError, ValueError):
+        pass
+    return out
+
+
+def run_ewbd_rt(fifo: bool, rate_hz: float, seconds: float, tmp: Path) -> dict:
+    log = tmp / "rt.mcap"
+    cmd = ewbd_cmd() + ["run", "--profile", "programme", "--duration", repr(seconds), "--rate", repr(rate_hz),
+                        "--log", str(log), "--overwrite", "--json"]
+    if fifo:
+        cmd += ["--set", "loop.realtime.sched_fifo_priority=80", "--set", "loop.realtime.mlockall=true"]
+    snaps: list[tuple[float, dict]] = []
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
+
+    def sample() -> None:
+        t0 = time.monotonic()
+        for at in (1.0, seconds - 0.3):
+            while time.monotonic() - t0 < at and proc.poll() is None:
+                time.sleep(0.01)
+            if proc.poll() is None:
+                snaps.append((time.monotonic(), _cpu_snapshot(proc.pid)))
+
+    s = threading.Thread(target=sample, daemon=True)
+    s.start()
+    out, err = proc.communicate()
+    s.join(5)
+    summ = json.loads(out)
+    lp, lg = summ["loop"], summ.get("logger", {})
+    cpu = {}
+    if len(snaps) == 2:
+        dt = snaps[1][0] - snaps[0][0]
+        cpu = {k: (snaps[1][1][k] - snaps[0][1][k]) / dt * 100.0 for k in snaps[0][1]}
+    log.unlink(missing_ok=True)
+    return {"p99_us": lp["lateness_us_p99"], "p50_us": lp["lateness_us_p50"], "max_us": lp["lateness_us_max"],
+            "overruns": lp["overruns"], "ticks_executed": lp["ticks_executed"],
+            "overrun_rate": lp["overruns"] / max(1, lp["ticks_executed"]),
+            "compute_p99_us": lp["compute_us_p99"], "final_state": lp["final_state"],
+            "bytes_per_s": (lg.get("bytes_written") or 0) / seconds, "ticks_dropped": lg.get("ticks_dropped"),
+            "cpu_loop_pct": cpu.get("loop"), "cpu_writer_pct": cpu.get("writer"),
+            "cpu_process_pct": cpu.get("process"), "warnings": summ.get("warnings", [])}
+
+
+def section_rt(args, tmp: Path) -> dict:
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        raise SystemExit("cyclictest not found (Debian rt-tests)")
+    res = {}
+    for rate in args.rates:
+        interval_us = int(round(1e6 / rate))
+        for policy in ("fifo", "other"):
+            pairs = []
+            for i in range(args.pairs):
+                la = load()
+                ct = run_cyclictest(exe, policy, 80, interval_us, args.seconds, None, tmp, True)
+                ew = run_ewbd_rt(policy == "fifo", rate, args.seconds, tmp)
+                share = ct["over_1_period"] / ct["cycles"]
+                pair = {"load": la, "cyclictest_p99_us": ct["p99_us"], "cyclictest_over_period": share,
+                        "ratio": ew["p99_us"] / max(ct["p99_us"], 1.0), **{f"ewbd_{k}": v for k, v in ew.items()}}
+                pairs.append(pair)
+                print(f"  rt {rate:g} Hz {policy:5s} pair {i + 1}: load {la}  cyclictest p99 {ct['p99_us']:7.1f} us "
+                      f"(>1 period {share * 100:.3f} %)  ewbd p99 {ew['p99_us']:7.1f} us  ratio {pair['ratio']:.2f}  "
+                      f"overruns {ew['overruns']} ({ew['overrun_rate'] * 100:.3f} %)  compute p99 "
+                      f"{ew['compute_p99_us']:.1f} us  CPU loop {_pct(ew['cpu_loop_pct'])} writer "
+                      f"{_pct(ew['cpu_writer_pct'])}  {ew['bytes_per_s'] / 1000:.1f} kB/s", flush=True)
+            res[f"{rate:g}/{policy}"] = {"pairs": pairs, "median": _medians(pairs)}
+    return res
+
+
+def _pct(x) -> str:
+    return "?" if x is None else f"{x:.1f} %"
+
+
+def _medians(pairs: list[dict]) -> dict:
+    keys = [k for k, v in pairs[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    return {k: statistics.median(p[k] for p in pairs if p.get(k) is not None) for k in keys
+            if any(p.get(k) is not None for p in pairs)}
+
+
+# ------------------------------------------------------------------ whole processes
+def timed(cmd: list[str], tree: Path | None, cwd: Path) -> float:
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=cwd, env=env_for(tree))
+    dt = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)}: exit {p.returncode}: {p.stderr[-2000:]}")
+    return dt
+
+
+def fast_run(tree, tmp: Path, duration: float | None, log: Path) -> float:
+    cmd = ewbd_cmd() + ["run", "--fast", "--profile", "programme", "--log", str(log), "--overwrite"]
+    if duration is not None:
+        cmd += ["--duration", repr(duration)]
+    return timed(cmd, tree, tmp)
+
+
+def startup_s(tree, tmp: Path) -> float:
+    """Launch to the first tick (its log time is its deadline on the wall clock)."""
+    log = tmp / "startup.mcap"
+    t0_ns = time.time_ns()
+    p = subprocess.run(ewbd_cmd() + ["run", "--duration", "0.5", "--log", str(log), "--overwrite", "--json"],
+                       capture_output=True, text=True, cwd=tmp, env=env_for(tree))
+    if p.returncode != 0:
+        raise RuntimeError(p.stderr)
+    from ewbd.mcaplog.reader import read_log  # this tree's reader reads both encodings
+    first_ns = int(read_log(log)["/ewb/loop"].log_time[0])
+    return (first_ns - t0_ns) / 1e9
+
+
+def section_processes(args, tmp: Path, which: list[str]) -> dict:
+    trees = {"after": None}
+    if args.before:
+        trees["before"] = Path(args.before).resolve()
+    rows: dict[str, dict[str, list[float]]] = {}
+
+    def add(name: str, tree_name: str, v: float) -> None:
+        rows.setdefault(name, {}).setdefault(tree_name, []).append(v)
+
+    logs = {}
+    for tree_name, tree in trees.items():  # the 30.5 s logs the report section reads (each tree its own encoding)
+        logs[tree_name] = tmp / f"programme-{tree_name}.mcap"
+        fast_run(tree, tmp, None, logs[tree_name])
+        raw = logs[tree_name].read_bytes()
+        (tmp / f"cut-{tree_name}.mcap").write_bytes(raw[: len(raw) // 2])
+    for i in range(args.pairs):
+        la = load()
+        line = [f"pair {i + 1} (load {la}):"]
+        for tree_name, tree in trees.items():
+            if "fast" in which:
+                whole = fast_run(tree, tmp, None, tmp / "f.mcap")
+                short = fast_run(tree, tmp, 0.5, tmp / "f.mcap")
+                long_ = fast_run(tree, tmp, 20.5, tmp / "f.mcap")
+                margin = 20.0 / max(long_ - short, 1e-9)
+                add("fast programme whole (s)", tree_name, whole)
+                add("fast margin (x real time)", tree_name, margin)
+                line.append(f"{tree_name}: fast {whole:.3f} s, margin {margin:.0f}x")
+            if "startup" in which:
+                st = startup_s(tree, tmp)
+                add("start-up to the first tick (s)", tree_name, st)
+                line.append(f"start-up {st:.3f} s")
+            if "report" in which:
+                rep = timed(ewbd_cmd() + ["report", str(logs[tree_name])], tree, tmp)
+                cut = timed(ewbd_cmd() + ["report", str(tmp / f"cut-{tree_name}.mcap")], tree, tmp)
+                add("report 30.5 s log (s)", tree_name, rep)
+                add("report, log cut in half (s)", tree_name, cut)
+                line.append(f"report {rep:.3f} s (cut {cut:.3f} s)")
+        print("  " + "  ".join(line), flush=True)
+    sizes = {t: logs[t].stat().st_size / 30.5 for t in trees}
+    return {"rows": {k: {t: {"runs": v, "median": statistics.median(v)} for t, v in d.items()} for k, d in rows.items()},
+            "fast_log_bytes_per_s": sizes}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pairs", type=int, default=5)
+    ap.add_argument("--seconds", type=float, default=6.0, help="length of each real-time run")
+    ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 2000.0])
+    ap.add_argument("--only", nargs="+", choices=["rt", "fast", "startup", "report"],
+                    default=["rt", "fast", "startup", "report"])
+    ap.add_argument("--before", metavar="DIR", help="also run the tree in DIR (before), pair by pair")
+    ap.add_argument("--json", metavar="FILE")
+    args = ap.parse_args()
+    res: dict = {"load_at_start": load(), "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        procs = [w for w in args.only if w != "rt"]
+        if procs:
+            print("whole processes (fast / start-up / report):", flush=True)
+            res["processes"] = section_processes(args, tmp, procs)
+        if "rt" in args.only:
+            print(f"real time, {args.seconds:g} s runs, full logging:", flush=True)
+            res["rt"] = section_rt(args, tmp)
+    res["load_at_end"] = load()
+    print_summary(res)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2, default=str))
+    return 0
+
+
+def print_summary(res: dict) -> None:
+    print(f"\nmedians (load at start {res['load_at_start']}, at end {res['load_at_end']}):")
+    pr = res.get("processes")
+    if pr:
+        for name, d in pr["rows"].items():
+            print(f"  {name:34s} " + "  ".join(f"{t} {v['median']:.3f}" for t, v in d.items()))
+        print("  fast-mode log, bytes per second of run: " +
+              "  ".join(f"{t} {v:,.0f}" for t, v in pr["fast_log_bytes_per_s"].items()))
+    for key, d in res.get("rt", {}).items():
+        m = d["median"]
+        print(f"  rt {key:12s} cyclictest p99 {m['cyclictest_p99_us']:7.1f} us  ewbd p99 {m['ewbd_p99_us']:7.1f} us  "
+              f"ratio {m['ratio']:.2f}  overruns {m['ewbd_overrun_rate'] * 100:.3f} % vs cyclictest >1 period "
+              f"{m['cyclictest_over_period'] * 100:.3f} %  compute p99 {m['ewbd_compute_p99_us']:.1f} us  "
+              f"CPU loop {_pct(m.get('ewbd_cpu_loop_pct'))} writer {_pct(m.get('ewbd_cpu_writer_pct'))}  "
+              f"{m['ewbd_bytes_per_s'] / 1000:.1f} kB/s")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
