@@ -127,28 +127,16 @@ def extract(log, path: str, model: str) -> Record:
     # the first contiguous armed stretch (a fault ends it)
     breaks = np.flatnonzero(np.diff(idx) != 1)
     idx = idx[: breaks[0] + 1] if len(breaks) else idx
-    ticks = np.asarray(lp["tick"][:n])[idx]
     if rate <= 0:
         raise IdentifyError(f"log {path}: no loop.rate_hz in the config metadata")
     dt = 1.0 / rate
-    k0 = int(ticks[0])
-    m = int(ticks[-1]) - k0 + 1
-    if len(idx) < MIN_SAMPLES or m * dt < MIN_ACTIVE_S:
-        raise IdentifyError(f"log {path}: too short: {len(idx)} armed samples over {m * dt:.2f} s "
+    rec = _on_the_plant_grid(log, n, idx, dt, profile, backend)
+    m = len(rec.u_v)
+    n_samples = int(np.sum(~np.isnan(rec.theta_rad)))
+    if n_samples < MIN_SAMPLES or m * dt < MIN_ACTIVE_S:
+        raise IdentifyError(f"log {path}: too short: {n_samples} armed samples over {m * dt:.2f} s "
                             f"(need >= {MIN_SAMPLES} samples and >= {MIN_ACTIVE_S:g} s of experiment)")
-    pos = ticks - k0
-    u = np.full(m, np.nan)
-    u[pos] = np.asarray(ctl["voltage_cmd_v"][:n], dtype=float)[idx]
-    for k in range(1, m):  # a skipped tick: the driver held the last command
-        if np.isnan(u[k]):
-            u[k] = u[k - 1]
-    def col(topic, f):
-        out = np.full(m, np.nan)
-        if f in log[topic].fields:
-            out[pos] = np.asarray(log[topic][f][:n], dtype=float)[idx]
-        return out
-    rec = Record(dt, np.arange(m) * dt, u, col("/ewb/telemetry", "current_a"),
-                 col("/ewb/telemetry", "encoder_angle_rad"), col("/ewb/telemetry", "force_n"), profile, backend)
+    u = rec.u_v
     if np.std(u) < MIN_VOLTAGE_STD_V:
         raise IdentifyError(f"log {path}: no excitation: the voltage is constant at {np.mean(u):.3g} V "
                             f"(std {np.std(u):.2g} V < {MIN_VOLTAGE_STD_V:g} V)")
@@ -164,6 +152,93 @@ def extract(log, path: str, model: str) -> Record:
         raise IdentifyError(f"log {path}: the load cell never exceeded {MAX_FREE_FORCE_N:g} N: no contact, "
                             "--model full needs the pad on the disc (use --model motor)")
     return rec
+
+
+def _on_the_plant_grid(log, n: int, idx: np.ndarray, dt: float, profile: str, backend: str) -> Record:
+    """The armed stretch on the grid of the plant's own periods, as the driver stepped it.
+
+    Each distinct telemetry sample (its own time: the model's step, or the frame's kernel
+    timestamp on a bus) is one step of the driver, which applies the newest command it has
+    received for every period since its previous step (a firmware that missed periods catches
+    up with the command it has then, as the firmware-sim and a real watchdogged driver do).
+    So: period index of a sample K = floor((t - phase)/dt) with the phase of the on-time samples;
+    the periods since the previous sample get the newest command sent before the sample
+    (send time = tick deadline + lateness + compute in real time, the deadline on a simulated
+    clock); the sample is the state after them. On
+    the model backend this is exactly one period per tick with the previous tick's command.
+    """
+    ctl, tel, lp = log["/ewb/control"], log["/ewb/telemetry"], log["/ewb/loop"]
+    t_cmd = np.asarray(ctl.log_time[:n], dtype=np.int64)
+    late = np.nan_to_num(np.asarray(lp["lateness_us"][:n], dtype=float)) if "lateness_us" in lp.fields else 0.0
+    comp = np.nan_to_num(np.asarray(lp["compute_us"][:n], dtype=float)) if "compute_us" in lp.fields else 0.0
+    if log.metadata.get("config", {}).get("fast") == "True":
+        send_ns = t_cmd + 1  # a simulated clock: the command leaves at its deadline (compute is wall time)
+    else:
+        send_ns = t_cmd + np.round((late + comp) * 1e3).astype(np.int64)
+    volts = np.asarray(ctl["voltage_cmd_v"][:n], dtype=float)
+    if "output_enabled" in ctl.fields:
+        volts = np.where(np.asarray(ctl["output_enabled"][:n], dtype=bool), volts, 0.0)
+    order = np.argsort(send_ns, kind="stable")
+    send_ns, volts = send_ns[order], volts[order]
+    # the distinct samples of the armed stretch (a tick without a new frame repeats the old one)
+    t_s_all = np.asarray(tel.publish_time[:n], dtype=np.int64)
+    lo_i, hi_i = idx[0], idx[-1]
+    sel = np.arange(lo_i, hi_i + 1)
+    t_smp, first = np.unique(t_s_all[sel], return_index=True)
+    rows = sel[first]
+    counter = (np.asarray(tel["telemetry_alive_counter"][:n], dtype=np.int64)[rows]
+               if "telemetry_alive_counter" in tel.fields else np.full(len(rows), -1))
+    # deadline grid of the driver: its on-time steps are the early edge of the sample times' phase
+    t_rel = (t_smp - t_smp[0]) * 1e-9 / dt
+    wrapped = (t_rel + 0.5) % 1.0 - 0.5
+    edge = float(np.percentile(wrapped, 1))
+    lat = float(np.median(wrapped)) - edge          # typical lateness of an on-time step (periods)
+    d_t = np.floor(t_rel - edge + 1e-3).astype(np.int64)  # the latest deadline at or before each sample
+    d = np.empty(len(rows), np.int64)
+    d[0] = d_t[0]
+    keep = np.ones(len(rows), bool)
+    gap = np.zeros(len(rows), np.int64)
+    for j in range(1, len(rows)):
+        prev = d[j - 1]
+        if counter[j] >= 0 and counter[j - 1] >= 0:
+            g = int((counter[j] - counter[j - 1]) % 16)
+            if g == 0:                       # the same frame again
+                keep[j], d[j] = False, prev
+                continue
+            # consecutive steps: a step serves the deadline after the previous step ended (a late
+            # wake-up is caught up at the next step); frames the PC did not keep: on-time steps
+            want = d_t[j - 1] + 1 if g == 1 else d_t[j]
+            d[j] = min(max(want, prev + g), max(d_t[j], prev + 1))
+            gap[j] = g
+        else:                                # no bus (the model backend): one step per sample time
+            d[j] = max(d_t[j], prev + 1)
+            gap[j] = 0
+        if d[j] <= prev:
+            keep[j], d[j] = False, prev
+    k_idx = d - d[0]
+    m = int(k_idx[keep][-1]) + 1
+    u = np.zeros(m)
+
+    def cmd_at(t_ns) -> np.ndarray:
+        """The newest command sent before ``t_ns``."""
+        i = np.searchsorted(send_ns, t_ns, side="left") - 1
+        return np.where(i >= 0, volts[np.clip(i, 0, None)], 0.0)
+    kk, tt, gg = k_idx[keep], t_smp[keep], gap[keep]
+    for a, b, t_j, g in zip(kk[:-1], kk[1:], tt[1:], gg[1:]):
+        if g == 1:   # one step of the driver (catching up if it was late): the command it had then
+            u[a:b] = cmd_at(np.array([t_j]))[0]
+        else:        # steps on time at their deadlines (+ the typical lateness), the last one at t_j
+            q = np.arange(a + 1, b + 1)
+            when = t_smp[0] + np.round((q + d[0] + edge + lat) * dt * 1e9).astype(np.int64)
+            u[a:b] = cmd_at(np.minimum(when, t_j))
+    rows, k_idx = rows[keep], kk
+    def col(f: str) -> np.ndarray:
+        out = np.full(m, np.nan)
+        if f in tel.fields:
+            out[k_idx] = np.asarray(tel[f][:n], dtype=float)[rows]
+        return out
+    return Record(dt, np.arange(m) * dt, u, col("current_a"), col("encoder_angle_rad"), col("force_n"),
+                  profile, backend)
 
 
 # ------------------------------------------------------------------ the model
@@ -275,9 +350,12 @@ def _integrated_autocorrelation(e: np.ndarray, max_lag: int = 500) -> float:
     return tau
 
 
-def _speed(theta: np.ndarray, dt: float) -> np.ndarray:
+def _speed(theta: np.ndarray, dt: float, at: np.ndarray | None = None) -> np.ndarray:
+    """Encoder speed between consecutive samples (``at``: the grid indices to use; default the
+    measured ones), placed at the later sample."""
     w = np.full_like(theta, np.nan)
-    w[1:] = np.diff(theta) / dt
+    k = np.flatnonzero(~np.isnan(theta)) if at is None else at
+    w[k[1:]] = np.diff(theta[k]) / (np.diff(k) * dt)
     return w
 
 
@@ -297,10 +375,10 @@ def fit(rec: Record, model: str = "motor") -> dict:
     n_log = len(names)
     # nuisance parameters: input delay, current-sensor offset, encoder offset (the encoder floors
     # to whole counts: on average half a count below the angle), load-cell offset
-    names += ["tau", "i_off", "th_off"] + (["f_off"] if model == "full" else [])
-    x0 += [0.5 * rec.dt_s, 0.0, 0.0] + ([0.0] if model == "full" else [])
-    lo = [v - 8.0 for v in x0[:n_log]] + [0.0, -np.inf, -np.inf] + ([-np.inf] if model == "full" else [])
-    hi = [v + 8.0 for v in x0[:n_log]] + [4.0 * rec.dt_s, np.inf, np.inf] + ([np.inf] if model == "full" else [])
+    names += ["tau", "i_off"] + (["f_off"] if model == "full" else [])
+    x0 += [0.5 * rec.dt_s, 0.0] + ([0.0] if model == "full" else [])
+    lo = [v - 8.0 for v in x0[:n_log]] + [0.0, -np.inf] + ([-np.inf] if model == "full" else [])
+    hi = [v + 8.0 for v in x0[:n_log]] + [4.0 * rec.dt_s, np.inf] + ([np.inf] if model == "full" else [])
     n_fit = int(len(rec.u_v) * FIT_FRACTION)
     for seg, part in (("fit", rec.u_v[:n_fit]), ("validation", rec.u_v[n_fit:])):
         if np.std(part) < MIN_VOLTAGE_STD_V:
@@ -310,7 +388,12 @@ def fit(rec: Record, model: str = "motor") -> dict:
                                 "experiment that excites the whole record")
     fit_mask = np.zeros(len(rec.u_v), bool)
     fit_mask[:n_fit] = True
-    chans = [("i", rec.i_a), ("theta", rec.theta_rad)] + ([("force", rec.force_n)] if model == "full" else [])
+    # current and encoder speed (between consecutive samples, measured and simulated alike): the
+    # speed, not the angle, because an input the log cannot reconstruct exactly (a bus stall)
+    # leaves a transient error in the speed but a permanent offset in its integral
+    measured = np.flatnonzero(~np.isnan(rec.theta_rad))
+    w_meas = _speed(rec.theta_rad, rec.dt_s)
+    chans = [("i", rec.i_a), ("w", w_meas)] + ([("force", rec.force_n)] if model == "full" else [])
     valid = [fit_mask & ~np.isnan(y) for _, y in chans]
     scale = [float(np.nanstd(y[v])) or 1.0 for (_, y), v in zip(chans, valid)]
 
@@ -321,7 +404,7 @@ def fit(rec: Record, model: str = "motor") -> dict:
     def predict(x):
         p = params(x)
         s = simulate(p, rec.u_v, rec.dt_s, theta0)
-        preds = [s[:, 0] + p["i_off"], s[:, 2] + p["th_off"]]
+        preds = [s[:, 0] + p["i_off"], _speed(s[:, 2], rec.dt_s, measured)]
         if model == "full":
             preds.append(p["g"] * (s[:, 2] - theta0) + p["f_off"])
         return preds, s
@@ -403,7 +486,7 @@ def fit(rec: Record, model: str = "motor") -> dict:
     val = np.zeros(len(rec.u_v), bool)
     val[n_fit:] = True
     vaf_i = _vaf(np.where(val, rec.i_a, np.nan), np.where(val, preds[0], np.nan))
-    w_meas, w_sim = _speed(rec.theta_rad, rec.dt_s), _speed(preds[1], rec.dt_s)
+    w_sim = preds[1]
     vaf_w = _vaf(np.where(val, w_meas, np.nan), np.where(val, w_sim, np.nan))
     vafs = {"current": vaf_i, "speed": vaf_w}
     if model == "full":

@@ -106,7 +106,7 @@ def curve(plant, voltage_v: float, datasheet: Datasheet | None = None, n: int = 
         for p in datasheet.points:
             m = point(p.torque_nm / plant.gear_ratio)
             measured = {q: getattr(p, q) for q in QUANTITIES if getattr(p, q) is not None}
-            if "output_power_w" not in measured and p.speed_rpm is not None:
+            if "output_power_w" not in measured and p.speed_rpm is not None and p.torque_nm > 0:
                 measured["output_power_w"] = p.torque_nm * p.speed_rpm * RAD_S_PER_RPM  # T w at the output
             if "efficiency_pct" not in measured and "output_power_w" in measured and p.input_power_w:
                 measured["efficiency_pct"] = 100.0 * measured["output_power_w"] / p.input_power_w

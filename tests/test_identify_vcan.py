@@ -1,0 +1,102 @@
+"""Identification from a log recorded over a real vcan0 with the firmware-sim (issue 15).
+
+The same motor (non-default parameters, current noise on, encoder quantized) is recorded
+twice with ``ident-prbs`` at 100 Hz: in-process on the model backend (``--fast``), and over
+vcan0 (``ewbd firmware-sim`` as the driver board, ``ewbd run --backend vcan``: the
+protocol's scaling of voltage, current, encoder and force, its quantization, and the bus's
+timing). ``ewbd identify`` on each must agree within their standard errors. The vcan
+harness is the project's (tests/harness/fixtures.py ``vcan_env``, a User-Mode-Linux guest
+where the kernel has no vcan, with the guest's raised timeouts and arm_after_ticks 20); in
+CI a missing vcan is a failure, not a skip.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+from tests.harness.fixtures import vcan_env  # noqa: F401  (fixture)
+from tests.test_identify import CHANGED, TRUE
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+#: 100 Hz, not the 200 Hz of the other guest tests: in the guest the firmware-sim stalls for up
+#: to ~280 ms (one slow CPU shared with the daemon and its writer) and then catches up with the
+#: command it has at that moment, so around each stall the applied voltage is only approximately
+#: reconstructible from the log. At 200 Hz (8 s) that cost J_m its identifiability (named not
+#: identifiable), and a 12 s run drifted into the travel limit (the safety layer's safe state);
+#: at 100 Hz the guest keeps up well enough. 3 V (not 6 V) for the same reason.
+RATE = 100
+PROFILE = "ident-prbs:amplitude_v=3,duration_s=12"
+#: what the vcan run must pin down (D_m, a 3.7 s friction time constant, may be named not identifiable)
+MUST_ESTIMATE = ("plant.motor_resistance_ohm", "plant.motor_inductance_h", "plant.motor_back_emf_v_s_per_rad",
+                 "plant.motor_torque_constant_nm_per_a", "plant.motor_inertia_kg_m2")
+TLM_TIMEOUT_S = 0.05 if os.environ.get("EWBD_VCAN_MODE") == "native" else 0.25
+#: agreement: |vcan - model| within this many combined standard errors, sqrt(se_a^2 + se_b^2):
+#: two independent estimates differ by more than one combined standard error a third of the
+#: time, by more than two 5 % of the time
+K_SE = 2.0
+#: A known limitation outside identification, worked around here (reported to the protocol's
+#: owner): the PC's EncoderUnwrapper takes the first 16-bit sample as is (0..65535). With the
+#: air gap the firmware-sim's plant at rest sits a rounding error below its rest angle, the
+#: encoder floors that to -1 count, and the PC starts at 65535 counts = +100.5 rad. The safety
+#: layer's plausibility check (force vs angle through the model) then faults at once. The
+#: identification itself is offset-free (the fit has an encoder offset), so only that check is
+#: widened for this run, and the travel limit moved by that offset (150 -> 250 rad). After a
+#: stall the firmware-sim's catch-up step moves the encoder by up to ~2 rad between two frames a
+#: few ms apart, which the speed check reads as ~1000 rad/s (the motor turns at <= 60 rad/s at
+#: 3 V): that check is widened too. All three are guest artefacts, not identification.
+DAEMON_EXTRA = ("--set safety.plausibility_band_n=1e9 --set safety.max_travel_rad=250 "
+                "--set safety.max_motor_speed_radps=1e4")
+
+
+def _sets() -> str:
+    return " ".join(f"--set {shlex.quote(s)}" for s in CHANGED)
+
+
+def _identify(path: Path) -> dict:
+    cp = subprocess.run([PY, "-m", "ewbd", "identify", str(path), "--json"], capture_output=True, text=True,
+                        timeout=120, cwd=ROOT)
+    assert cp.returncode == 0, cp.stderr
+    return json.loads(cp.stdout)
+
+
+def test_identify_over_vcan_agrees_with_the_model_backend(vcan_env, tmp_path):  # noqa: F811
+    script = textwrap.dedent(f"""\
+        cd {shlex.quote(str(tmp_path))}
+        {PY} -m ewbd firmware-sim --channel vcan0 --rate {RATE} --set can.command_timeout_s=0.25 {_sets()} 2> fw.err & FW=$!
+        {PY} -m ewbd run --backend vcan --rate {RATE} --set loop.arm_after_ticks=20 --profile {PROFILE} --log vcan.mcap \\
+            --json --set can.telemetry_timeout_s={TLM_TIMEOUT_S} --set can.heartbeat_wait_s=20 \\
+            --set can.heartbeat_timeout_s={TLM_TIMEOUT_S * 2:g} {DAEMON_EXTRA} {_sets()} > summary.json 2> daemon.err
+        RC=$?
+        kill -TERM $FW; wait $FW; FWRC=$?
+        echo "daemon=$RC firmware=$FWRC"
+        exit 0
+    """)
+    cp = vcan_env.run_script(script, timeout_s=150, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    err = {n: (tmp_path / n).read_text() if (tmp_path / n).exists() else "" for n in ("fw.err", "daemon.err")}
+    print(f"\n[identify/{vcan_env.kind}] {vcan_env.last_run_s:.1f} s; {cp.stdout.strip()}")
+    assert cp.returncode == 0, cp.stderr
+    assert "daemon=0 firmware=0" in cp.stdout, (cp.stdout, err)
+    # the same experiment on the model backend, in-process, at the same rate
+    sim = subprocess.run([PY, "-m", "ewbd", "run", "--fast", "--rate", str(RATE), "--profile", PROFILE,
+                          "--log", str(tmp_path / "sim.mcap"), *sum((["--set", s] for s in CHANGED), [])],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert sim.returncode == 0, sim.stderr
+    a, b = _identify(tmp_path / "vcan.mcap"), _identify(tmp_path / "sim.mcap")
+    assert a["backend"] == "vcan" and b["backend"] == "sim"
+    assert set(MUST_ESTIMATE) <= set(a["estimates"]) and set(MUST_ESTIMATE) <= set(b["estimates"]), (
+        a["not_identifiable"], b["not_identifiable"])
+    for key, ea in a["estimates"].items():
+        if key not in b["estimates"]:
+            continue
+        eb = b["estimates"][key]
+        se = (ea["stderr"] ** 2 + eb["stderr"] ** 2) ** 0.5
+        print(f"  {key:<40} vcan {ea['value']:.5g} +- {ea['stderr']:.2g}  model {eb['value']:.5g} +- "
+              f"{eb['stderr']:.2g}  ({abs(ea['value'] - eb['value']) / se:.2f} se)  truth {TRUE.get(key, float('nan')):.5g}")
+        assert abs(ea["value"] - eb["value"]) <= K_SE * se, (key, ea, eb)
+    assert a["vaf_pct"] > 90.0, a["vaf_pct_by_channel"]
