@@ -56,7 +56,9 @@ CONTACT_MARGIN_RAD = 10.0
 # (key, default) per experiment; every value a float (seed an integer)
 _DEFAULTS: dict[str, dict[str, float]] = {
     # levels amplitude_v * (1/3, 2/3, 1), each as +L, -L, -L, +L for step_s, then step_s at 0 V
-    "ident-steps": {"amplitude_v": 6.0, "step_s": 0.08, "duration_s": 6.0, "tail_s": 0.5},
+    # on_disc=1: the pad on the disc (for `ewbd identify --model full`): unipolar steps 0 -> L -> 0
+    # (a clamping force, never a pull), L = amplitude_v * (1/3, 2/3, 1), each step_s
+    "ident-steps": {"amplitude_v": 6.0, "step_s": 0.08, "duration_s": 6.0, "tail_s": 0.5, "on_disc": 0.0},
     # Manchester-coded maximum-length sequence: bit 1 -> (+a, -a), bit 0 -> (-a, +a), each clock_s
     "ident-prbs": {"amplitude_v": 6.0, "clock_s": 0.04, "duration_s": 6.0, "tail_s": 0.5, "seed": 1.0},
     # triangle 0 -> +a -> 0 -> -a -> 0, each leg ramp_s: quasi-static speed, for the friction
@@ -171,10 +173,10 @@ def build(kind: str, settings: dict[str, float]) -> Experiment:
             raise ProfileError(f"profile {kind}: step_s must be > 0")
         levels: list[float] = []
         fracs = (1 / 3, 2 / 3, 1.0)
+        pattern = (lambda L: [L, 0.0]) if s["on_disc"] else (lambda L: [L, -L, -L, L, 0.0])
         i = 0
-        while (len(levels) + 5) * T <= active + 1e-9:
-            L = a * fracs[i % 3]
-            levels += [L, -L, -L, L, 0.0]
+        while (len(levels) + len(pattern(1.0))) * T <= active + 1e-9:
+            levels += pattern(a * fracs[i % 3])
             i += 1
         if not levels:
             raise ProfileError(f"profile {kind}: duration_s - tail_s must hold at least one doublet pair (5 step_s)")
@@ -209,7 +211,8 @@ def build(kind: str, settings: dict[str, float]) -> Experiment:
     values += [0.0, 0.0]
     name = kind + ("" if not settings else ":" + ",".join(f"{k}={v:g}" for k, v in settings.items()))
     return Experiment(name, (0.0, dur), (0.0, 0.0), kind=kind, settings=tuple(s.items()),
-                      voltage_times_s=tuple(times), voltage_values_v=tuple(values))
+                      voltage_times_s=tuple(times), voltage_values_v=tuple(values),
+                      off_disc=not s.get("on_disc", 0.0))
 
 
 def parse_experiment(spec: str) -> Experiment:
@@ -260,6 +263,16 @@ def check_experiment(exp: Experiment, config) -> None:
         raise ConfigError(f"profile {exp.name}: amplitude {exp.amplitude_v:g} V beyond the output limits "
                           f"[{c.output_min_v:g}, {c.output_max_v:g}] V (controller.output_min_v/max_v)")
     if not exp.off_disc:
+        # the pad on the disc from rest: the static force of the largest level must stay well
+        # inside the load cell's and the safety layer's force limit
+        from sim_backend.model import continuous_model
+        if config.plant.air_gap_enabled:
+            raise ConfigError(f"profile {exp.name} runs with the pad on the disc from rest, but the configured "
+                              "model has the 0.5 mm gap (plant.air_gap_enabled: true)")
+        f_max = continuous_model(config.plant).dc_gain_n_per_v() * exp.amplitude_v
+        if f_max > 0.8 * config.safety.max_force_n:
+            raise ConfigError(f"profile {exp.name}: {exp.amplitude_v:g} V holds {f_max:.0f} N on the model, beyond "
+                              f"80 % of safety.max_force_n {config.safety.max_force_n:g} N: lower amplitude_v")
         return
     if not config.plant.air_gap_enabled:
         raise ConfigError(f"profile {exp.name} keeps the wedge off the disc (motor and screw only), but the "

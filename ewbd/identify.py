@@ -19,7 +19,9 @@ adds the load: the screw and calliper act on the shaft as a torsion spring k_the
 the force follows the angle statically, F = g theta (the screw mode, ~8 kHz, is far above
 any loop rate: it is not observable, so K_a and D_a are named not identifiable). g gives
 the calliper stiffness (geometry known), k_theta then the screw efficiency at the
-configured mu (assumption).
+configured mu (assumption) and under K_t = K_e (the motor sees k_theta J_m; with the reference's
+K_t 1.3 % below K_e, eta comes out 1.3 % low, as J_m comes out 1.3 % high). Experiment:
+``ident-steps:on_disc=1`` (unipolar steps, the pad on the disc from rest, no air gap).
 
 Method: output-error least squares on the exactly discretized model (zero-order hold via
 the matrix exponential, with a fitted input delay tau that covers the bus's transport and
@@ -469,7 +471,7 @@ def fit(rec: Record, model: str = "motor") -> dict:
         quantities["eta"] = (eta, {"g": 1, "kth": -1, "Ke": -1, "k": 1})
         depends["eta"] = ["g", "kth", "Ke", "k"]
         assumptions.append(f"mu = {geo['mu']:g} (configured): the screw efficiency follows from the load spring "
-                           "under it; the screw mode (~8 kHz) is above the loop rate, so K_a and D_a are not "
+                           "and K_t = K_e (the motor sees k_theta J_m: eta inherits J_m's assumption); the screw mode (~8 kHz) is above the loop rate, so K_a and D_a are not "
                            "observable; quasi-static force F = g theta")
         not_ident += [KEYS["K_a"], KEYS["D_a"]]
     estimates: dict[str, dict[str, float]] = {}

@@ -277,3 +277,39 @@ def test_record_identify_tune_meets_the_targets(tmp_path):
     assert step["rise_time_s"] <= tun.max_rise_time_s
     assert step["settling_time_s"] <= tun.max_settling_time_s
     assert abs(step["steady_state_error_n"]) <= tun.max_steady_state_error_pct / 100 * 10217
+
+
+# ------------------------------------------------------------------ --model full (the pad on the disc)
+FULL_PROFILE = "ident-steps:on_disc=1,amplitude_v=1,step_s=0.5,duration_s=6.5"
+FULL_TRUE = {"plant.caliper_stiffness_n_per_m": 40.0e6, "plant.screw_efficiency": 0.70}
+
+
+def test_full_model_identifies_the_stiffness_in_contact(tmp_path):
+    """A new calliper (K_cal -11 %) and a worn screw (eta 0.70): unipolar voltage steps with the pad
+    on the disc; the force follows the angle statically, the load spring is seen by the motor."""
+    p = tmp_path / "full.mcap"
+    record(p, FULL_PROFILE, NOISE + [f"{k}={v!r}" for k, v in FULL_TRUE.items()])
+    res = identify_json(p, "--model", "full")
+    for key, want in FULL_TRUE.items():
+        e = res["estimates"][key]
+        print(f"full {key:<36} error {100 * (e['value'] / want - 1):+.3f} %  stderr {100 * e['stderr'] / e['value']:.3f} %")
+        assert e["value"] == pytest.approx(want, rel=0.03)
+    # the reference motor (K_t 0.0156 != K_e 0.0158): K_e within 5 %, J_m within 8 % under K_t = K_e
+    assert res["estimates"]["plant.motor_back_emf_v_s_per_rad"]["value"] == pytest.approx(0.0158, rel=0.05)
+    assert res["estimates"]["plant.motor_inertia_kg_m2"]["value"] == pytest.approx(7.094e-5, rel=0.08)
+    assert {"plant.screw_stiffness_n_per_m", "plant.screw_damping_n_s_per_m"} <= set(res["not_identifiable"])
+    assert res["vaf_pct_by_channel"]["force"] > 99.0
+    # the motor model needs the wedge off the disc: refused on this log; full needs contact
+    rc, _, err = ewbd("identify", str(p))
+    assert rc == 2 and "on the disc" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_full_model_on_a_free_run_is_refused(prbs_log):
+    rc, _, err = ewbd("identify", str(prbs_log), "--model", "full")
+    assert rc == 2 and "no contact" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_on_disc_steps_are_bounded_by_the_force_limit(tmp_path):
+    rc, _, err = ewbd("run", "--fast", "--profile", "ident-steps:on_disc=1,amplitude_v=2", "--log",
+                      str(tmp_path / "x.mcap"))
+    assert rc == 2 and "safety.max_force_n" in err and not (tmp_path / "x.mcap").exists(), err
