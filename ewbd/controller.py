@@ -133,12 +133,15 @@ class PID:
         self.voltage_cmd_v = output_v
         self.saturated = False
 
-    def resume(self, setpoint_n: float, measurement_n: float, i_term_v: float, d_term_v: float) -> None:
-        """The memories a period with these inputs and terms left behind (replay restarts from a
-        logged tick: the tick's record holds the integral, the filter output and both inputs)."""
+    def resume(self, setpoint_n: float, measurement_n: float, i_term_v: float, d_term_v: float,
+               voltage_cmd_v: float) -> None:
+        """The memories a period with these inputs, terms and output left behind (replay restarts from
+        a logged tick: the tick's record holds the integral, the filter output, both inputs and the
+        output that a bumpless retune continues from)."""
         self._e_prev = setpoint_n - measurement_n
         self._dx_prev = self._c * setpoint_n - measurement_n
         self.i_term_v, self.d_term_v = i_term_v, d_term_v
+        self.voltage_cmd_v = voltage_cmd_v
 
     def update(self, setpoint_n: float, measurement_n: float) -> float:
         e = setpoint_n - measurement_n

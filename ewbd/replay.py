@@ -24,6 +24,7 @@ keys ``--config``/``--set`` name (the user's value wins).
 """
 from __future__ import annotations
 
+import ast
 import json
 import re
 from dataclasses import dataclass, field
@@ -49,7 +50,7 @@ NEEDED = {
 #: the sections of the log's config that replay takes (the controller and its period)
 REPLAYED_SECTIONS = ("controller", "loop")
 _OVERRUN = re.compile(r"tick (\d+) overran: skipped (\d+) period")
-_SET = re.compile(r"^(controller\.[a-z_]+) = (.+)$")
+_SET = re.compile(r"controller\.([a-z_]+) = (.+?)(?=, controller\.|$)")  # "controller.kp = 0.0003, ..."
 _STATE_OK = next(iter(DriverState))
 
 
@@ -161,27 +162,35 @@ def log_config(log, path: str, config_file: str | None, overrides: list[str]) ->
 
 @dataclass
 class Change:
-    """A run-time change of the controller's parameters, as the log records it."""
+    """What the loop did to the controller between two ticks, as the log records it: ``set``/``gains``
+    (new parameters, then -- while armed -- the memories set so the output continues: ``ewbd serve``'s
+    bumpless retune), ``controller`` (the parameters a rotated file starts with: no memory change),
+    ``arm``/``disarm`` (the state the loop was in when a later change of the same tick came)."""
 
     log_time_ns: int
-    update: dict[str, float]
+    kind: str
+    update: dict
     text: str
 
 
 def run_time_changes(log) -> list[Change]:
     out = []
     for e in log.events:
-        if e.name == "set":
-            m = _SET.match(e.message)
-            if m is not None:
-                out.append(Change(e.log_time_ns, {m.group(1).split(".", 1)[1]: float(m.group(2))}, e.message))
+        if e.name in ("set", "gains"):
+            update = {k: ast.literal_eval(v) for k, v in _SET.findall(e.message)}
+            if update:
+                out.append(Change(e.log_time_ns, e.name, update, e.message))
         elif e.name == "controller":  # the parameter set a rotated file starts with
             try:
                 params = json.loads(e.message)
             except ValueError:
                 continue
             if isinstance(params, dict):
-                out.append(Change(e.log_time_ns, params, "controller parameters at the start of this file"))
+                out.append(Change(e.log_time_ns, "controller", params, "controller parameters at the start of this file"))
+        elif e.name == "state" and e.message.startswith("armed"):
+            out.append(Change(e.log_time_ns, "arm", {}, e.message))
+        elif (e.name == "state" and e.message.startswith("disarmed")) or e.name == "fault":
+            out.append(Change(e.log_time_ns, "disarm", {}, e.message))
     return out
 
 
@@ -281,12 +290,23 @@ def replay(path: str, config_file: str | None = None, overrides: list[str] | Non
     sp, f, cur = ticks.setpoint_n, ticks.force_n, ticks.current_a
     cnt, ang = ticks.encoder_counts, ticks.encoder_angle_rad
     for k in range(n):
+        # the loop's state when the requests of this tick were served: as the tick before left it,
+        # then as this tick's own state events say (arm/disarm requests come before a change)
+        armed_now = bool(k > 0 and follows[k] and enabled[k - 1])
         for ch in at.get(k, ()):
+            if ch.kind in ("arm", "disarm"):
+                armed_now = ch.kind == "arm"
+                if armed_now:
+                    pid.reset()  # arming starts from rest
+                continue
             upd = {key: v for key, v in ch.update.items() if f"controller.{key}" not in user_keys}
             if upd:
                 pid.retune(ControllerParams.model_validate({**pid.params.model_dump(), **upd}))
                 applied.append({"t_s": (ch.log_time_ns - int(lt[0])) / 1e9, "tick": int(tk[k]), "change": ch.text,
                                 "applied": upd})
+            if ch.kind != "controller" and armed_now and k > 0 and follows[k]:
+                # ewbd serve's bumpless retune: the next output continues from the last one
+                pid.initialize(float(sp[k - 1]), float(f[k - 1]), pid.voltage_cmd_v)
         setpoint[0] = float(sp[k])
         driver.sample = TelemetrySample(lt[k] / 1e9, float(cur[k]), int(cnt[k]), float(ang[k]), float(f[k]),
                                         _STATE_OK, 0, bool(enabled[k]))
@@ -294,7 +314,8 @@ def replay(path: str, config_file: str | None = None, overrides: list[str] | Non
         # every tick replayed leaves the memories known (a hold resets them); before the first tick
         # of the file and after a gap they are not: an armed tick there seeds them from its record
         if armed and not follows[k]:
-            pid.resume(float(sp[k]), float(f[k]), float(ticks.i_term_v[k]), float(ticks.d_term_v[k]))
+            pid.resume(float(sp[k]), float(f[k]), float(ticks.i_term_v[k]), float(ticks.d_term_v[k]),
+                       float(ticks.voltage_cmd_v[k]))
             seeds.append(k)
             rec[k], p_t[k], i_t[k], d_t[k] = ticks.voltage_cmd_v[k], ticks.p_term_v[k], ticks.i_term_v[k], \
                 ticks.d_term_v[k]

@@ -108,8 +108,9 @@ def test_lost_batches_restart_exactly(model_log, tmp_path):
 
 
 def test_serve_rotated_files_with_run_time_changes(tmp_path):
-    """`ewbd serve` in real time: arm, setpoints, `set controller.kp/ki` (exact floats), a stalled
-    tick (overrun, skipped periods), `log rotate` mid-run: each file alone replays to 0.0."""
+    """`ewbd serve` in real time: arm, setpoints, `set controller.kp/ki` and `gains` (exact floats, applied
+    bumplessly while armed), a stalled tick (overrun, skipped periods), `log rotate` mid-run: each file
+    alone replays to 0.0."""
     from tests.test_serve import _start, _stop, arm, call
     proc, listener, sock = _start(tmp_path, "loop:\n  rate_hz: 500\n  arm_after_ticks: 0\n")
     try:
@@ -128,7 +129,9 @@ def test_serve_rotated_files_with_run_time_changes(tmp_path):
         assert call(sock, cmd="setpoint", value=6000.0)["ok"]
         time.sleep(0.3)
         assert call(sock, cmd="set", key="controller.ki", value=0.00071)["ok"]
-        time.sleep(0.4)
+        time.sleep(0.3)
+        assert call(sock, cmd="gains", controller={"kd": 3.1e-5, "anti_windup": "clamping"})["ok"]
+        time.sleep(0.3)
     finally:
         rc, err = _stop(proc, listener)
     assert rc == 0, err
@@ -143,7 +146,8 @@ def test_serve_rotated_files_with_run_time_changes(tmp_path):
     # the loop had (its "controller" event), then ki changes
     assert second["seeds"] == 1
     applied = [c["applied"] for c in second["run_time_changes"]]
-    assert applied[0]["kp"] == 0.00031234567890123 and applied[-1] == {"ki": 0.00071}
+    assert applied[0]["kp"] == 0.00031234567890123 and applied[-2:] == [{"ki": 0.00071},
+                                                                        {"kd": 3.1e-5, "anti_windup": "clamping"}]
     # the stall overran: periods were skipped, which is not a gap
     assert first["gaps"] == [] and second["gaps"] == []
 
