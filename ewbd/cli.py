@@ -100,6 +100,21 @@ def _remove_empty(dirs: list[Path]) -> None:
             return
 
 
+def _live_view(args) -> tuple[str, int] | None:
+    """--live [--live-host H] [--live-port P], checked before anything starts."""
+    from ewbd.errors import ConfigError
+    if not args.live:
+        if args.live_host is not None or args.live_port is not None:
+            raise ConfigError("--live-host/--live-port need --live")
+        return None
+    if args.log == "none":
+        raise ConfigError("--live needs a log: the live view is fed by the log's writer (drop --log none)")
+    port = 8765 if args.live_port is None else args.live_port
+    if not 0 <= port <= 65535:
+        raise ConfigError(f"--live-port {port}: not a TCP port (0 .. 65535; 0: any free one)")
+    return (args.live_host or "127.0.0.1", port)
+
+
 def cmd_run(args) -> int:
     from datetime import datetime, timezone
 
@@ -112,6 +127,7 @@ def cmd_run(args) -> int:
     config, raw = _load(args, _rate(args))
     profile = parse_profile(args.profile)
     _checked_ticks(args, config, profile)
+    live_view = _live_view(args)
     created: list[Path] = []
     if args.log == "none":
         log = None
@@ -123,7 +139,7 @@ def cmd_run(args) -> int:
         log = d / f"ewbd-{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}.mcap"
     opts = daemon.RunOptions(backend=args.backend, channel=args.channel, profile=profile, duration_s=args.duration,
                              log_path=log, fast=args.fast, live=sys.stderr.isatty() and not args.json,
-                             config_file=args.config, overwrite=args.overwrite)
+                             config_file=args.config, overwrite=args.overwrite, live_view=live_view)
     try:
         summary = daemon.run(config, raw, opts)
     finally:
@@ -176,7 +192,9 @@ def cmd_serve(args) -> int:
     svc = Service(config, raw, args.backend or config.service.backend, args.channel, args.config)
     result = svc.serve()
     print(f"ewbd serve: stopped ({result['stopped_by'] or 'end'}), state {result['final_state']}, "
-          f"{result['ticks']} ticks, last log {result['log']}", file=sys.stderr)
+          f"{result['ticks']} ticks, last log {result['log']}"
+          + (f"; live view {result['live'].get('url')}: {result['live'].get('ticks_published', 0)} ticks published, "
+             f"{result['live']['dropped']} batches dropped" if result.get("live") else ""), file=sys.stderr)
     return 0 if result["final_state"] != "fault" and not result["writer_error"] else 1
 
 
@@ -321,6 +339,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing --log file (refused otherwise)")
     p.add_argument("--fast", action="store_true", help="simulated clock, as fast as possible (model backend only)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--live", action="store_true", help="serve the log's channels to Foxglove over WebSocket")
+    p.add_argument("--live-host", metavar="ADDR", help="address the live view binds (default 127.0.0.1)")
+    p.add_argument("--live-port", type=int, metavar="PORT", help="its port (default 8765; 0: any free one)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("serve", help="service mode (systemd): loop until stopped, driven through ewbctl")

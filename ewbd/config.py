@@ -113,6 +113,9 @@ class ServiceParams(BaseModel):
     log_rotate_mb: float = Field(gt=0)
     log_keep_days: float = Field(gt=0)
     log_keep_gb: float = Field(gt=0)
+    live_view: bool = Field(description="serve the log's channels over the Foxglove WebSocket protocol (ewbd/live.py)")
+    live_host: str = Field(min_length=1, description="address the live view binds (loopback: the unit's drop-in)")
+    live_port: int = Field(ge=0, le=65535, description="its TCP port (0: any free one)")
 
     @property
     def socket_mode_bits(self) -> int:

@@ -46,6 +46,7 @@ class RunOptions:
     live: bool = False
     config_file: str | None = None
     overwrite: bool = False  # replace an existing log file (--overwrite); refused otherwise
+    live_view: tuple[str, int] | None = None  # (host, port): serve the channels to Foxglove (ewbd/live.py)
 
 
 def _versions() -> dict[str, str]:
@@ -161,7 +162,8 @@ def open_backend(config: EwbdConfig, backend: str, channel: str | None, fast: bo
 
 
 def new_logger(path: Path, config: EwbdConfig, raw_config: dict, pid: PID, driver, *, blocking: bool,
-               config_file: str | None, run_info: dict[str, str], keep_columns: bool = False):
+               config_file: str | None, run_info: dict[str, str], keep_columns: bool = False,
+               live_socket: str | None = None):
     """An MCAP logger (not yet started) with the run's metadata and config attachments
     (``keep_columns``: the writer hands back what it wrote, for `ewbd run`'s step table)."""
     from ewbd.mcaplog.writer import McapLogger
@@ -173,7 +175,8 @@ def new_logger(path: Path, config: EwbdConfig, raw_config: dict, pid: PID, drive
         attachments.append((Path(config_file).name, "application/yaml", Path(config_file).read_bytes()))
     return McapLogger(path, metadata=meta, attachments=attachments, with_plant=driver.plant_state() is not None,
                       blocking=blocking, batch_ticks=config.logging.batch_ticks,
-                      max_queued_batches=config.logging.max_queued_batches, keep_columns=keep_columns)
+                      max_queued_batches=config.logging.max_queued_batches, keep_columns=keep_columns,
+                      live_socket=live_socket)
 
 
 def make_runner(config: EwbdConfig, driver, pid: PID, programme: Profile | None, *, fast: bool,
@@ -232,11 +235,15 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         early.restore()
         raise
     sink = NullSink()
+    view = None
     try:
         pid = profile.make_controller(config)  # the PID, or an experiment's voltage programme
+        if opts.live_view is not None:
+            view = start_live_view(*opts.live_view, driver)
         if opts.log_path is not None:
             sink = new_logger(opts.log_path, config, raw_config, pid, driver, blocking=opts.fast,
                               config_file=opts.config_file, keep_columns=True,
+                              live_socket=view.socket_path if view is not None else None,
                               run_info={"backend": opts.backend, "profile": profile.name,
                                         "duration_s": repr(duration), "fast": str(opts.fast)})
             sink.start()
@@ -254,6 +261,7 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
     finally:
         early.restore()
         stats = safe_close(driver, sink)
+        live = view.stop() if view is not None else None
     # the run's own speed: from the loop's start until the last tick is in the file
     rep.wall_s = time.perf_counter() - runner.wall0_s
     summary = {"backend": opts.backend, "profile": profile.name, "fast": opts.fast,
@@ -270,7 +278,17 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
                              "batches_dropped": stats.batches_dropped, "events_logged": stats.events_logged,
                              "bytes_written": stats.bytes_written, "writer_error": stats.writer_error}
         summary["log_data"] = stats.log  # what the file holds, in memory (not JSON: cmd_run takes it out)
+    if live is not None:
+        summary["live"] = {**live, "dropped": getattr(stats, "live_dropped", 0)}
     return summary
+
+
+def start_live_view(host: str, port: int, driver):
+    """The live-view process (ewbd/live.py), its URL on stderr once it listens."""
+    from ewbd.live import LiveView
+    view = LiveView(host, port, with_plant=driver.plant_state() is not None).start()
+    print(f"ewbd: live view on {view.url}", file=sys.stderr, flush=True)
+    return view
 
 
 class EarlySignals:

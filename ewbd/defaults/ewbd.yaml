@@ -111,6 +111,9 @@ service:                         # `ewbd serve` (systemd/ewbd.service), driven w
   log_rotate_mb: 512.0           # ... or at this size, whichever first (and on `ewbctl log rotate`)
   log_keep_days: 30.0            # older MCAP files in logging.directory are deleted ...
   log_keep_gb: 20.0              # ... and the oldest while the total exceeds this
+  live_view: false               # Foxglove live view (WebSocket); the unit needs systemd/ewbd.service.d/live-view.conf
+  live_host: 127.0.0.1           # loopback only by default
+  live_port: 8765
 
 design:                          # the sizing step of reference section 4
   braking_force_n: 7152.0

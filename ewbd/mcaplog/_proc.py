@@ -235,6 +235,8 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
             mm.close()
         return
     status_conn.send(("ready", {"fast_path": fast is not None, "priority": priority_note}))
+    from ewbd.live import LiveForward
+    live = LiveForward(cfg.get("live_socket"))  # the live view gets what the file gets, never waited for
     kept = _KeptColumns(bool(cfg.get("keep_columns")))
 
     fd = doorbell_fd
@@ -272,6 +274,7 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
                 if kind == _ring.KIND_TICKS:
                     enc = encoder.encode(payload)
                     kept.add(payload)
+                    live.ticks(payload, TICK_SIZE)
                     if fast is not None:
                         fast.add(enc, np)
                     else:
@@ -286,6 +289,7 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
                     ticks_logged += enc.n_ticks
                 else:
                     t, level, name, msg = _ring.unpack_event(payload)
+                    live.event(payload)
                     w.add_message(ev_chan, t, encode_log(t, level, name, msg), t)
                     if kept.parts is not None:
                         kept.events.append((t, level, name, msg))
@@ -340,6 +344,7 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
                     "bytes_written": bytes_written,
                     "writer_error": error,
                     "kept": kept.result() if error is None else None,
+                    "live_dropped": live.dropped,
                 },
             )
         )

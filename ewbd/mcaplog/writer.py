@@ -38,6 +38,7 @@ class LoggerStats:
     bytes_written: int = 0
     writer_error: str | None = None
     fast_path: bool = False
+    live_dropped: int = 0  # batches and events the writer could not hand to the live view (ewbd/live.py)
     #: with ``keep_columns``: what the file holds for the step table (a LogData of the ticks
     #: and events written; None if the run was too long to keep or the writer failed)
     log: object | None = None
@@ -73,6 +74,7 @@ class McapLogger:
         chunk_size: int = 1024 * 1024,
         _test_hooks: dict | None = None,
         keep_columns: bool = False,
+        live_socket: str | None = None,
         _public_api_only: bool = False,
     ):
         if batch_ticks < 1 or max_queued_batches < 1:
@@ -91,6 +93,7 @@ class McapLogger:
         self._hooks = dict(_test_hooks or {})
         self._public_api_only = _public_api_only
         self.keep_columns = keep_columns  # the writer hands back what it wrote (`ewbd run`'s step table)
+        self.live_socket = live_socket
         self.slot_size = max(8 + batch_ticks * TICK_SIZE, 8192)
         self._buf = bytearray(batch_ticks * TICK_SIZE)
         self._polls = 0
@@ -163,6 +166,7 @@ class McapLogger:
             "public_api_only": self._public_api_only,
             "keep_columns": self.keep_columns,
             "lower_priority": not self.blocking,  # blocking = --fast: nothing to protect, the loop waits
+            "live_socket": self.live_socket,  # the live view's datagram socket (ewbd/live.py), or None
         }
         try:
             wp = _spawn.take()
@@ -327,6 +331,7 @@ class McapLogger:
             bytes_written=done.get("bytes_written", 0),
             writer_error=self._error,
             fast_path=self.fast_path,
+            live_dropped=done.get("live_dropped", 0),
             log=self._kept_log(done.get("kept")),
         )
         return self._stats

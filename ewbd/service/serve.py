@@ -24,7 +24,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from ewbd.controller import PID, ControllerParams
-from ewbd.daemon import EarlySignals, make_runner, new_logger, open_backend, run_threaded, safe_close
+from ewbd.daemon import EarlySignals, make_runner, new_logger, open_backend, run_threaded, safe_close, start_live_view
 from ewbd.errors import LogPathError
 from ewbd.loop.runner import INFO, WARNING, LogSink
 from ewbd.loop.setpoint import SetpointSource
@@ -91,6 +91,8 @@ class Service:
         self._log_opened_s = 0.0
         self._rotate_now = threading.Event()
         self._done = threading.Event()
+        self.view = None  # the live view (ewbd/live.py, service.live_view): one for every log file
+        self.live_dropped = 0  # batches the writers of the closed files could not hand to it
         _check_log_dir(self.log_dir)  # made only once the control socket exists
         self.driver = open_backend(config, backend, channel, fast=False)
         self.pid = PID(config.controller, config.dt_s)
@@ -106,7 +108,8 @@ class Service:
     def _open_logger(self):
         path = self._new_log_path()
         lg = new_logger(path, self.config, self.raw, self.pid, self.driver, blocking=False,
-                        config_file=self.config_file, run_info={"backend": self.backend, "mode": "serve"})
+                        config_file=self.config_file, run_info={"backend": self.backend, "mode": "serve"},
+                        live_socket=self.view.socket_path if self.view is not None else None)
         lg.start()
         return lg, path
 
@@ -126,7 +129,7 @@ class Service:
             self.sink.current, self.sink.path = new, path
         self._log_opened_s = time.monotonic()
         self.rotations += 1
-        old.close()
+        self.live_dropped += getattr(old.close(), "live_dropped", 0)
         self._retention()
         return path
 
@@ -173,7 +176,8 @@ class Service:
                 "force_n": None if s is None else s.force_n, "source": self.source.describe(),
                 "backend": self.backend, "log_file": str(self.sink.path) if self.sink.path else None,
                 "log_dropped_ticks": self.sink.dropped_ticks, "uptime_s": time.monotonic() - self.started_s,
-                "faults": dict(r.safety.counts), **self._controller_status(r)}
+                "faults": dict(r.safety.counts), "live_view": self.view.url if self.view is not None else None,
+                **self._controller_status(r)}
 
     @staticmethod
     def _controller_status(r) -> dict:
@@ -293,6 +297,8 @@ class Service:
                                    max_clients=sv.max_clients, client_timeout_s=sv.client_timeout_s,
                                    max_requests_per_s=sv.max_requests_per_s, reply_timeout_s=sv.request_timeout_s)
             server.start()
+            if sv.live_view:  # before the first file: every writer hands its ticks to the same server
+                self.view = start_live_view(sv.live_host, sv.live_port, self.driver)
             try:
                 self.log_dir.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
@@ -313,5 +319,7 @@ class Service:
             if server is not None:
                 server.stop()
             stats = safe_close(self.driver, self.sink)
+            live = self.view.stop() if self.view is not None else None
         return {"stopped_by": rep.stopped_by, "final_state": rep.final_state, "ticks": rep.ticks,
-                "rotations": self.rotations, "log": str(self.sink.path), "writer_error": getattr(stats, "writer_error", None)}
+                "rotations": self.rotations, "log": str(self.sink.path), "writer_error": getattr(stats, "writer_error", None),
+                "live": None if live is None else {**live, "dropped": self.live_dropped + getattr(stats, "live_dropped", 0)}}

@@ -1,0 +1,245 @@
+"""Live view: the log's channels over the Foxglove WebSocket protocol, with foxglove-sdk's server.
+
+Where it runs, and why: the loop thread does the loop and nothing else. Every tick already
+goes to the MCAP writer process; that process also hands each batch it receives (the same
+packed tick records) and each event to the **live-view process** (``LiveView``), one
+long-lived process per daemon, over a Unix datagram socket that it writes without ever
+waiting (``LiveForward``: a full socket buffer or an absent live view drops the batch and
+counts it). So the loop's only cost is the writer's, a stalled client stalls nobody, and the
+server survives log rotation (``ewbd serve`` starts a writer per file; each new writer sends to
+the same socket, the port never moves).
+
+The live-view process encodes the ticks with the writer's own encoder (``TickEncoder``: the
+same CDR bodies and ros2msg schemas as the file) and publishes them on the same topics, so
+the shipped layout (foxglove/ewbd-layout.json) works live unchanged. foxglove-sdk keeps a
+bounded backlog per client (``message_backlog_size``) and drops the oldest messages of a
+client that does not read; the loop never sees it.
+
+Drops counted: batches and events the writer could not hand over (``live_dropped`` in the
+logger's statistics); the live process reports what it published and how many clients it
+served when it stops.
+"""
+from __future__ import annotations
+
+import errno
+import json
+import os
+import select
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+from ewbd.errors import EwbdError
+
+KIND_TICKS, KIND_EVENT = b"T", b"E"
+#: the largest datagram sent: whole ticks up to this many bytes (Unix datagrams must fit the buffer)
+MAX_DATAGRAM = 32 * 1024
+#: the live process's receive buffer: ~1 s of ticks at 1 kHz with the plant (202 B per tick)
+RECV_BUFFER_BYTES = 256 * 1024
+#: foxglove-sdk's per-client backlog (messages): ~0.25 s of the four tick topics at 1 kHz
+CLIENT_BACKLOG_MESSAGES = 1024
+START_TIMEOUT_S = 20.0
+
+
+class LiveViewError(EwbdError):
+    """The live view cannot start (port in use, bad host)."""
+
+    exit_code = 2
+
+
+class LiveForward:
+    """The writer process's side: each batch and event as datagrams, never waiting."""
+
+    def __init__(self, path: str | None):
+        self.path = path
+        self.sent = 0
+        self.dropped = 0
+        self._sock = None
+        if path:
+            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            self._sock.setblocking(False)
+
+    def _send(self, kind: bytes, payload: bytes | memoryview) -> None:
+        try:
+            self._sock.sendto(kind + bytes(payload), self.path)
+            self.sent += 1
+        except OSError as exc:  # full (EAGAIN/ENOBUFS), no live process (ENOENT/ECONNREFUSED), ...
+            if exc.errno not in (errno.EAGAIN, errno.ENOBUFS, errno.ENOENT, errno.ECONNREFUSED, errno.EMSGSIZE):
+                raise
+            self.dropped += 1
+
+    def ticks(self, blob: bytes | memoryview, tick_size: int) -> None:
+        if self._sock is None:
+            return
+        step = max(tick_size, MAX_DATAGRAM // tick_size * tick_size)
+        mv = memoryview(blob)
+        for off in range(0, len(mv), step):
+            self._send(KIND_TICKS, mv[off:off + step])
+
+    def event(self, payload: bytes) -> None:
+        if self._sock is not None:
+            self._send(KIND_EVENT, payload)
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+
+@dataclass
+class LiveStats:
+    url: str
+    ticks_published: int = 0
+    events_published: int = 0
+    clients_seen: int = 0
+    subscriptions: int = 0
+
+
+class LiveView:
+    """The daemon's handle on the live-view process: start it (the port bound, or LiveViewError),
+    hand its socket path to every MCAP writer, stop it at the end (its statistics)."""
+
+    def __init__(self, host: str, port: int, with_plant: bool):
+        self.host, self.port, self.with_plant = host, port, with_plant
+        self._dir = tempfile.mkdtemp(prefix="ewbd-live-")
+        self.socket_path = str(Path(self._dir) / "ticks.sock")
+        self._proc: subprocess.Popen | None = None
+        self.url = ""
+
+    def start(self) -> "LiveView":
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self._proc = subprocess.Popen(
+            [sys.executable, "-P", "-m", "ewbd.live", "--socket", self.socket_path, "--host", self.host,
+             "--port", str(self.port)] + (["--with-plant"] if self.with_plant else []),
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, close_fds=True, text=True)
+        ready, _, _ = select.select([self._proc.stdout], [], [], START_TIMEOUT_S)
+        line = self._proc.stdout.readline() if ready else ""
+        msg = json.loads(line) if line.startswith("{") else {"error": "the live-view process did not start"}
+        if "error" in msg:
+            self._kill()
+            raise LiveViewError(f"live view on {self.host}:{self.port}: {msg['error']}")
+        self.port, self.url = msg["port"], msg["url"]
+        return self
+
+    def _kill(self) -> None:
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.kill()
+            self._proc.wait(5)
+        self._cleanup()
+
+    def _cleanup(self) -> None:
+        for p in (self.socket_path, self._dir):
+            try:
+                (os.unlink if p == self.socket_path else os.rmdir)(p)
+            except OSError:
+                pass
+
+    def stop(self, timeout_s: float = 5.0) -> dict:
+        """Stop the server (stdin closed); returns its statistics."""
+        if self._proc is None:
+            return {}
+        stats: dict = {"url": self.url}
+        try:
+            out, _ = self._proc.communicate(timeout=timeout_s)  # closes its stdin: the stop signal
+            for line in out.splitlines():
+                if line.startswith("{"):
+                    stats.update(json.loads(line))
+        except subprocess.TimeoutExpired:
+            self._kill()
+            stats["error"] = "the live-view process did not stop in time (killed)"
+        self._proc = None
+        self._cleanup()
+        return stats
+
+
+# ---------------------------------------------------------------------------- the live-view process
+def _serve(socket_path: str, host: str, port: int, with_plant: bool) -> int:
+    import foxglove
+
+    from ewbd.mcaplog import _ring
+    from ewbd.mcaplog._proc import lower_priority
+    from ewbd.mcaplog._encode import TickEncoder
+    from ewbd.mcaplog.cdr import encode_log
+    from ewbd.mcaplog.records import TICK_SIZE
+    from ewbd.mcaplog.schemas import (EVENTS_TOPIC, LOG_SCHEMA, LOG_SCHEMA_NAME, MESSAGE_ENCODING, SCHEMA_ENCODING,
+                                      schema_bytes, topic_schema, topics_for)
+
+    # as the writer: a waking loop thread preempts us at once; a busy client costs the loop nothing
+    priority_note = lower_priority()
+    stats = LiveStats(url="")
+
+    class Listener(foxglove.ServerListener):
+        def on_subscribe(self, client, channel) -> None:  # noqa: ARG002
+            stats.subscriptions += 1
+
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER_BYTES)
+    try:
+        sock.bind(socket_path)
+        server = foxglove.start_server(name="ewbd", host=host, port=port, server_listener=Listener(),
+                                       message_backlog_size=CLIENT_BACKLOG_MESSAGES)
+    except Exception as exc:  # noqa: BLE001  one line to the parent
+        print(json.dumps({"error": str(exc) or type(exc).__name__}), flush=True)
+        return 2
+    specs = topics_for(with_plant)
+    channels = [foxglove.Channel(spec.topic, message_encoding=MESSAGE_ENCODING,
+                                 schema=foxglove.Schema(name=spec.schema_name, encoding=SCHEMA_ENCODING,
+                                                        data=schema_bytes(topic_schema(spec))))
+                for spec in specs]
+    events = foxglove.Channel(EVENTS_TOPIC, message_encoding=MESSAGE_ENCODING,
+                              schema=foxglove.Schema(name=LOG_SCHEMA_NAME, encoding=SCHEMA_ENCODING,
+                                                     data=schema_bytes(LOG_SCHEMA)))
+    encoder = TickEncoder(list(enumerate(specs)))
+    k = len(specs)
+    stats.url = f"ws://{host}:{server.port}"
+    print(json.dumps({"port": server.port, "url": stats.url, "priority": priority_note}), flush=True)
+
+    stop = threading.Event()
+
+    def watch_stdin() -> None:  # the parent closes our stdin to stop us (or dies)
+        sys.stdin.read()
+        stop.set()
+    threading.Thread(target=watch_stdin, daemon=True).start()
+    sock.settimeout(0.2)
+    while not stop.is_set():
+        try:
+            data = sock.recv(MAX_DATAGRAM + 16)
+        except socket.timeout:
+            continue
+        kind, payload = data[:1], data[1:]
+        if kind == KIND_TICKS and len(payload) % TICK_SIZE == 0 and payload:
+            enc = encoder.encode(payload)
+            log_t = enc.log_t
+            for i, body in enumerate(encoder.bodies(enc)):
+                channels[i % k].log(body, log_time=int(log_t[i]))
+            stats.ticks_published += enc.n_ticks
+        elif kind == KIND_EVENT:
+            t, level, name, msg = _ring.unpack_event(payload)
+            events.log(encode_log(t, level, name, msg), log_time=t)
+            stats.events_published += 1
+    server.stop()
+    sock.close()
+    print(json.dumps({"ticks_published": stats.ticks_published, "events_published": stats.events_published,
+                      "subscriptions": stats.subscriptions}), flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    p = argparse.ArgumentParser(prog="ewbd.live", description="the live-view process (started by ewbd run/serve)")
+    p.add_argument("--socket", required=True)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--with-plant", action="store_true")
+    a = p.parse_args(argv)
+    return _serve(a.socket, a.host, a.port, a.with_plant)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
