@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -266,28 +265,22 @@ def _zoh_parts(A: np.ndarray, B: np.ndarray, dt: float, f: float) -> tuple[np.nd
 
 def simulate(p: dict, u: np.ndarray, dt: float, theta0: float) -> np.ndarray:
     """States [i, w, theta] (rows = samples) from rest for the held voltages ``u``; y[k] after u[:k]."""
-    from scipy.signal import lfilter
     A, B = _cont(p)
     tau = max(p.get("tau", 0.0), 0.0) / dt
     m, f = int(math.floor(tau)), tau - math.floor(tau)
     Ad, G0, G1 = _zoh_parts(A, B, dt, f)
     us = np.concatenate([np.zeros(m), u])[: len(u)]        # delayed by m whole periods
     us1 = np.concatenate([[0.0], us])[: len(u)]            # and one more for the early part
-    # exact linear recursion x[k+1] = Ad x[k] + G0 us[k] + G1 us1[k], by modal-free lfilter on each state
-    out = np.empty((len(u), 3))
-    from scipy.signal import ss2tf
+    # the exact recursion x[k+1] = Ad x[k] + G0 us[k] + G1 us1[k], per state as a transfer
+    # function run by lfilter (C speed; a Python loop over the samples would dominate the fit)
+    from scipy.signal import lfilter, ss2tf
+    out = np.zeros((len(u), 3))
     for j in range(3):
         C = np.zeros((1, 3))
         C[0, j] = 1.0
         for G, v in ((G0, us), (G1, us1)):
-            num, den = ss2tf(Ad, G, C, np.zeros((1, 1)))
-            y = lfilter(num[0], den, v)
-            if G is G0:
-                acc = y
-            else:
-                acc = acc + y
-        # ss2tf's num has the direct term at z^0; a strictly proper system gives y[k] from u[:k]
-        out[:, j] = acc
+            num, den = ss2tf(Ad, G, C, np.zeros((1, 1)))  # strictly proper: y[k] from v[:k]
+            out[:, j] += lfilter(num[0], den, v)
     out[:, 2] += theta0
     return out
 
@@ -296,9 +289,13 @@ def simulate(p: dict, u: np.ndarray, dt: float, theta0: float) -> np.ndarray:
 _MOTOR_NAMES = ("R", "L", "Ke", "k", "d")
 
 
-def _reference() -> dict:
+def _reference_plant():
     from ewbd.config import load_config
-    p = load_config(None)[0].plant
+    return load_config(None)[0].plant
+
+
+def _reference() -> dict:
+    p = _reference_plant()
     return {"R": p.motor_resistance_ohm, "L": p.motor_inductance_h, "Ke": p.motor_back_emf_v_s_per_rad,
             "k": p.motor_torque_constant_nm_per_a / p.motor_inertia_kg_m2,
             "d": p.motor_friction_nm_s_per_rad / p.motor_inertia_kg_m2}
@@ -361,7 +358,7 @@ def _speed(theta: np.ndarray, dt: float, at: np.ndarray | None = None) -> np.nda
     return w
 
 
-def fit(rec: Record, model: str = "motor") -> dict:
+def fit(rec: Record, model: str = "motor", geometry: dict | None = None) -> dict:
     """Estimates (config keys), standard errors, identifiability, VAF on the held-out segment."""
     from scipy.optimize import least_squares
     ref = _reference()
@@ -461,7 +458,7 @@ def fit(rec: Record, model: str = "motor") -> dict:
     ]
     not_ident: list[str] = []
     if model == "full":
-        geo = _geometry()
+        geo = geometry or geometry_of(_reference_plant())
         # g = K_cal t a3 a4 * s (s: the series factor of screw and wedge springs, ~0.998 at the reference)
         quantities["K_cal"] = (p["g"] / geo["g_per_kcal"], {"g": 1})
         depends["K_cal"] = ["g"]
@@ -504,28 +501,20 @@ def fit(rec: Record, model: str = "motor") -> dict:
                          "u_v": rec.u_v, "split_s": n_fit * rec.dt_s}}
 
 
-def _geometry() -> dict:
-    return _GEOMETRY
-
-
-_GEOMETRY: dict = {}
-
-
-def _set_geometry(plant) -> None:
-    """Geometry of the configured plant (known on the rig: ratio, lead, angles), for --model full."""
+def geometry_of(plant) -> dict:
+    """What the rig's config knows for --model full (ratio, lead, angles, mu): the factors from the
+    static gain force/angle to K_cal and from the load spring to eta."""
     t = math.tan(math.radians(plant.alpha_deg))
     a3 = plant.lead_m * plant.n_a / (2 * math.pi)
     a4 = math.cos(plant.beta_rad)
     ka = plant.screw_stiffness_n_per_m
     kw = plant.caliper_stiffness_n_per_m * t * (plant.mu - t)
     series = (ka / a4 ** 2) / (ka / a4 ** 2 - kw)   # x_w/theta = a3 a4 * series
-    _GEOMETRY.update(t=t, mu=plant.mu, a3a4_sq=(a3 * a4) ** 2 * series,
-                     g_per_kcal=t * a3 * a4 * series)
+    return {"t": t, "mu": plant.mu, "a3a4_sq": (a3 * a4) ** 2 * series, "g_per_kcal": t * a3 * a4 * series}
 
 
 def _reference_kth() -> float:
-    from ewbd.config import load_config
-    p = load_config(None)[0].plant
+    p = _reference_plant()
     t = math.tan(math.radians(p.alpha_deg))
     a3, a4 = p.lead_m * p.n_a / (2 * math.pi), math.cos(p.beta_rad)
     return (a3 * a4) ** 2 * p.caliper_stiffness_n_per_m * t * (t - p.mu) / p.screw_efficiency / p.motor_inertia_kg_m2
@@ -584,11 +573,9 @@ def plot(res: dict, path: str) -> None:
 
 def identify_log(path: str, model: str = "motor", config_plant=None) -> dict:
     """Read and identify; ``config_plant`` gives the known geometry for --model full (default: reference)."""
-    from ewbd.config import load_config
     from ewbd.report import load
-    _set_geometry(config_plant or load_config(None)[0].plant)
     log = load(path)
-    return fit(extract(log, path, model), model)
+    return fit(extract(log, path, model), model, geometry_of(config_plant or _reference_plant()))
 
 
 def cmd_identify(args) -> int:
