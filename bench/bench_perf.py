@@ -16,7 +16,7 @@ Sections (each pair run one after the other, never at the same time; --pairs N, 
   cyclictest's from its 1 us histogram), the ratio, ewbd's overrun rate (overruns per executed
   tick) beside the share of cyclictest's samples beyond one period, ewbd's compute p99, and the
   CPU the loop thread and the writer process used over the run (from /proc: utime+stime of the
-  ``ewbd-loop`` thread and of the writer child, sampled 1 s in and just before the end, as a
+  loop thread -- the one whose timer slack is 1 ns, which it sets itself -- and of the writer child, sampled 1 s in and just before the end, as a
   share of one core; the loop's includes its spin).  Load average beside each pair.
 * ``fast``: pairs of whole processes, wall time around the subprocess as a user sees it:
   ``ewbd run --fast --profile programme --log FILE`` (30.5 s simulated), and the margin
@@ -91,7 +91,8 @@ def _cpu_snapshot(pid: int) -> dict[str, float]:
     try:
         out["process"] = _stat_cpu_s(f"/proc/{pid}/stat")
         for tid in os.listdir(f"/proc/{pid}/task"):
-            if _comm(f"/proc/{pid}/task/{tid}/comm") == "ewbd-loop":
+            # the loop thread is the one that set its timer slack to 1 ns (ewbd.loop.realtime), the others 50 us
+            if _comm(f"/proc/{tid}/timerslack_ns") in ("0", "1"):  # 0: the kernel clears it for RT threads
                 out["loop"] = _stat_cpu_s(f"/proc/{pid}/task/{tid}/stat")
         with open(f"/proc/{pid}/task/{pid}/children") as f:
             for child in f.read().split():

@@ -6,6 +6,7 @@ import ctypes.util
 import errno
 import gc
 import os
+import struct
 import sys
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -25,6 +26,29 @@ def _why(exc: OSError) -> str:
 PR_SET_TIMERSLACK = 29
 
 
+#: the loop thread's time slice under the fair scheduler (SCHED_OTHER).  Linux's EEVDF scheduler
+#: (6.6+) gives a waking thread the CPU at once only if its virtual deadline -- vruntime plus its
+#: slice -- is earlier than the running one's: with the default 2.8-3 ms slice a loop that wakes
+#: on a busy CPU can wait a whole slice of another task (p99 lateness in ms).  A short slice
+#: (sched_attr.sched_runtime, honoured since 6.12; the kernel clamps it to 0.1-100 ms) makes
+#: the loop's deadline near, so it preempts on wake-up, without any privilege.
+FAIR_SLICE_NS = 100_000
+_SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}
+_SCHED_ATTR = struct.Struct("<IIqiIQQQ")  # size, policy, flags, nice, priority, runtime, deadline, period
+
+
+def _set_fair_slice(libc, slice_ns: int) -> str | None:
+    """The calling thread's fair-scheduler slice; why not, if it could not be set."""
+    nr = _SYS_SCHED_SETATTR.get(os.uname().machine)
+    if nr is None:
+        return f"no sched_setattr number known for {os.uname().machine}"
+    attr = ctypes.create_string_buffer(_SCHED_ATTR.pack(_SCHED_ATTR.size, os.SCHED_OTHER, 0, os.nice(0), 0,
+                                                        slice_ns, 0, 0))
+    if libc.syscall(nr, 0, attr, 0) != 0:
+        return os.strerror(ctypes.get_errno())
+    return None
+
+
 def apply_thread_settings(rt) -> list[str]:
     """Apply SCHED_FIFO and CPU affinity to the calling thread. Returns one warning per setting not applied."""
     warnings = []
@@ -38,6 +62,10 @@ def apply_thread_settings(rt) -> list[str]:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt.sched_fifo_priority))
         except OSError as exc:
             warnings.append(f"realtime: SCHED_FIFO priority {rt.sched_fifo_priority} not applied: {_why(exc)}")
+    if os.sched_getscheduler(0) == os.SCHED_OTHER:  # no SCHED_FIFO asked for, or not permitted
+        why = _set_fair_slice(libc, FAIR_SLICE_NS)
+        if why is not None:
+            warnings.append(f"realtime: fair-scheduler slice {FAIR_SLICE_NS // 1000} us not applied: {why}")
     if rt.cpu_affinity is not None:
         try:
             os.sched_setaffinity(0, set(rt.cpu_affinity))
