@@ -135,6 +135,7 @@ def run_ewbd_rt(fifo: bool, rate_hz: float, seconds: float, tmp: Path) -> dict:
             "overrun_rate": lp["overruns"] / max(1, lp["ticks_executed"]),
             "compute_p99_us": lp["compute_us_p99"], "final_state": lp["final_state"],
             "bytes_per_s": (lg.get("bytes_written") or 0) / seconds, "ticks_dropped": lg.get("ticks_dropped"),
+            "spin_pct": lp.get("spin_s", 0.0) / seconds * 100.0,  # of one core: the hybrid wait's spin
             "cpu_loop_pct": cpu.get("loop"), "cpu_writer_pct": cpu.get("writer"),
             "cpu_process_pct": cpu.get("process"), "warnings": summ.get("warnings", [])}
 
@@ -160,7 +161,7 @@ def section_rt(args, tmp: Path) -> dict:
                       f"(>1 period {share * 100:.3f} %)  ewbd p99 {ew['p99_us']:7.1f} us  ratio {pair['ratio']:.2f}  "
                       f"overruns {ew['overruns']} ({ew['overrun_rate'] * 100:.3f} %)  compute p99 "
                       f"{ew['compute_p99_us']:.1f} us  CPU loop {_pct(ew['cpu_loop_pct'])} writer "
-                      f"{_pct(ew['cpu_writer_pct'])}  {ew['bytes_per_s'] / 1000:.1f} kB/s", flush=True)
+                      f"{_pct(ew['cpu_writer_pct'])} (spin {ew['spin_pct']:.1f} %)  {ew['bytes_per_s'] / 1000:.1f} kB/s", flush=True)
             res[f"{rate:g}/{policy}"] = {"pairs": pairs, "median": _medians(pairs)}
     return res
 
@@ -288,7 +289,8 @@ def print_summary(res: dict) -> None:
         print(f"  rt {key:12s} cyclictest p99 {m['cyclictest_p99_us']:7.1f} us  ewbd p99 {m['ewbd_p99_us']:7.1f} us  "
               f"ratio {m['ratio']:.2f}  overruns {m['ewbd_overrun_rate'] * 100:.3f} % vs cyclictest >1 period "
               f"{m['cyclictest_over_period'] * 100:.3f} %  compute p99 {m['ewbd_compute_p99_us']:.1f} us  "
-              f"CPU loop {_pct(m.get('ewbd_cpu_loop_pct'))} writer {_pct(m.get('ewbd_cpu_writer_pct'))}  "
+              f"CPU loop {_pct(m.get('ewbd_cpu_loop_pct'))} (spin {m['ewbd_spin_pct']:.1f} %) writer "
+              f"{_pct(m.get('ewbd_cpu_writer_pct'))}  "
               f"{m['ewbd_bytes_per_s'] / 1000:.1f} kB/s")
 
 

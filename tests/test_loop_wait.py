@@ -150,3 +150,26 @@ def test_loop_over_the_hybrid_wait_keeps_absolute_deadlines_and_skips_overruns(s
     np.testing.assert_array_equal(ticks[late_at], [44])
     assert late[late_at[0]] == pytest.approx(300.0, abs=1.0)
     assert clock.spin_s > 0
+
+
+def test_the_loop_thread_gets_a_short_fair_slice_at_sched_other():
+    """At SCHED_OTHER the loop thread asks EEVDF for a 100 us slice (it preempts on wake-up)."""
+    from types import SimpleNamespace
+
+    from ewbd.loop.realtime import FAIR_SLICE_NS, apply_thread_settings
+    out = {}
+
+    def body():
+        out["warnings"] = apply_thread_settings(SimpleNamespace(sched_fifo_priority=None, cpu_affinity=None))
+        with open("/proc/thread-self/sched") as f:
+            out["sched"] = f.read()
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    slice_lines = [ln for ln in out["sched"].splitlines() if ln.startswith("se.slice")]
+    if not slice_lines:
+        pytest.skip("this kernel shows no se.slice (before EEVDF's custom slices, 6.12)")
+    if any("slice" in w for w in out["warnings"]):
+        pytest.skip(f"not applied here: {out['warnings']}")
+    assert int(float(slice_lines[0].split(":")[1])) == FAIR_SLICE_NS
