@@ -191,6 +191,39 @@ class TuningParams(BaseModel):
     workers: int | None = Field(ge=1, description="processes; null: one per CPU")
 
 
+class GainSet(BaseModel):
+    """One gain set of a schedule: the controller keys it changes, tuned at this mu."""
+
+    model_config = _STRICT
+    mu: float = Field(gt=0)
+    controller: dict[str, float | str] = Field(description="controller keys (e.g. ewbd tune --mu X's gains)")
+
+
+class SchedulingParams(BaseModel):
+    """Gain scheduling over pad friction (ewbd/loop/scheduling.py): an online mu estimate from
+    current per force at standstill, bumpless switching between sets, and a self-locking check."""
+
+    model_config = _STRICT
+    enabled: bool = Field(description="estimate mu, switch gain sets, latch a fault near self-locking")
+    sets: list[GainSet] = Field(description="gain sets in increasing mu (empty: estimate and check only)")
+    estimator_time_constant_s: float = Field(gt=0, description="low-pass of current and force")
+    estimator_min_force_n: float = Field(gt=0, description="estimate only while holding at least this force ...")
+    estimator_max_motor_speed_radps: float = Field(gt=0, description="... near standstill")
+    switch_hysteresis_mu: float = Field(ge=0, description="past the midpoint between two sets by this much")
+    self_lock_margin_mu: float = Field(gt=0, description="an estimate this close to tan(alpha) latches a fault")
+
+    @model_validator(mode="after")
+    def _check(self) -> "SchedulingParams":
+        mus = [s.mu for s in self.sets]
+        if mus != sorted(set(mus)):
+            raise ValueError("sets: mu values must increase strictly")
+        for s in self.sets:
+            unknown = set(s.controller) - set(ControllerParams.model_fields)
+            if unknown:
+                raise ValueError(f"sets: mu {s.mu:g}: unknown controller keys {sorted(unknown)}")
+        return self
+
+
 class EwbdConfig(BaseModel):
     model_config = _STRICT
     plant: PlantParams
@@ -203,6 +236,7 @@ class EwbdConfig(BaseModel):
     service: ServiceParams
     design: DesignParams
     tuning: TuningParams
+    scheduling: SchedulingParams
 
     @property
     def dt_s(self) -> float:
@@ -221,6 +255,20 @@ class EwbdConfig(BaseModel):
             raise ValueError(f"loop.rate_hz {self.loop.rate_hz:g}: outside the allowed range {lo:g}..{hi:g} Hz "
                              f"(at least {COMMANDS_PER_WATCHDOG} commands within can.command_timeout_s "
                              f"{self.can.command_timeout_s:g} s, the driver's command watchdog)")
+        return self
+
+    @model_validator(mode="after")
+    def _gain_sets_valid(self) -> "EwbdConfig":
+        tan_alpha = math.tan(math.radians(self.plant.alpha_deg))
+        for s in self.scheduling.sets:
+            if s.mu >= tan_alpha:
+                raise ValueError(f"scheduling.sets: mu {s.mu:g} at or beyond self-locking (tan alpha {tan_alpha:.4f})")
+            try:
+                ControllerParams.model_validate({**self.controller.model_dump(), **s.controller})
+            except ValidationError as exc:
+                err = exc.errors()[0]
+                raise ValueError(f"scheduling.sets: mu {s.mu:g}: {'.'.join(map(str, err['loc']))}: "
+                                 f"{err['msg']}") from None
         return self
 
 

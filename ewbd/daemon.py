@@ -26,6 +26,7 @@ from ewbd.errors import ConfigError
 from ewbd.loop.clock import MonotonicClock, SimulatedClock
 from ewbd.loop.cycle import ControlCycle
 from ewbd.loop.realtime import GcGuard, apply_process_settings, apply_thread_settings
+from ewbd.loop.scheduling import Scheduling
 from ewbd.loop.runner import WARNING, LoopReport, LoopRunner, NullSink
 from ewbd.mcaplog.writer import check_log_path
 from ewbd.profiles import Profile
@@ -191,7 +192,8 @@ def make_runner(config: EwbdConfig, driver, pid: PID, programme: Profile | None,
                       epoch_offset_ns=epoch_offset_ns, auto_arm=auto_arm, with_plant=driver.plant_state() is not None,
                       stop=threading.Event(), status=queue.Queue(maxsize=1) if live else None,
                       status_interval_s=config.loop.status_interval_s, requests=requests,
-                      programme=programme, arm_after_ticks=config.loop.arm_after_ticks)
+                      programme=programme, arm_after_ticks=config.loop.arm_after_ticks,
+                      scheduling=Scheduling(config) if config.scheduling.enabled else None)
 
 
 def _zero(_t_s: float) -> float:

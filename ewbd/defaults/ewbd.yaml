@@ -149,3 +149,12 @@ tuning:                          # `ewbd tune` and `ewbd robustness` (README: Co
   local_evaluations: 150         # Nelder-Mead refinement of the best (0: none)
   seed: 1
   workers: null                  # processes; null: one per CPU
+
+scheduling:                      # gain scheduling over pad friction (README: Gain scheduling); off by default
+  enabled: false
+  sets: []                       # [{mu: 0.35, controller: {kp: ..., ki: ...}}, ...] in increasing mu
+  estimator_time_constant_s: 0.2 # low-pass of measured current and force
+  estimator_min_force_n: 1000.0  # estimate only while holding at least this force ...
+  estimator_max_motor_speed_radps: 5.0  # ... near standstill (a static relation)
+  switch_hysteresis_mu: 0.005    # switch once the estimate is this far past the midpoint of two sets
+  self_lock_margin_mu: 0.002     # an estimate within this of tan(alpha) (0.4557) latches a fault

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from ewbd.events import Level
 from ewbd.loop.clock import Deadlines
 from ewbd.loop.cycle import ControlCycle
+from ewbd.loop.scheduling import Scheduling
 from ewbd.loop.setpoint import Programme, SetpointSource
 from ewbd.mcaplog.records import LOOP_STATE_CODES
 from ewbd.profiles import Profile
@@ -114,7 +115,8 @@ class LoopRunner:
                  sink, epoch_offset_ns: int, auto_arm: bool, with_plant: bool, stop: threading.Event,
                  status: "queue.Queue | None" = None, status_interval_s: float = 0.25,
                  requests: "queue.Queue | None" = None, stats_capacity: int = _STATS_CAPACITY,
-                 programme: "Profile | Programme | None" = None, arm_after_ticks: int = 0):
+                 programme: "Profile | Programme | None" = None, arm_after_ticks: int = 0,
+                 scheduling: "Scheduling | None" = None):
         self.cycle = cycle
         self.driver = cycle.driver
         self.pid = cycle.controller
@@ -139,6 +141,7 @@ class LoopRunner:
         self.programme = programme
         self.source = SetpointSource()
         cycle.setpoint_at = self.source.value
+        self.scheduling = scheduling  # gain scheduling over mu (None: off)
         # a simulated clock is on time by construction
         self.arm_after_ticks = 0 if getattr(clock, "simulated", False) else arm_after_ticks
         self.on_time_ticks = 0  # consecutive ticks without an overrun
@@ -188,6 +191,8 @@ class LoopRunner:
                     "ticks without an overrun (loop.arm_after_ticks)")
         self.source.cancel()
         self.pid.reset()  # from rest: the previous error is zero
+        if self.scheduling is not None:
+            self.scheduling.reset()
         self.driver.enable()
         self.safety.arm()
         self.event(t_s, INFO, "state", "armed")
@@ -250,6 +255,8 @@ class LoopRunner:
         safety = self.safety
         if safety.state is LoopState.ARMED:
             fault = safety.check(s, health, now_s)
+            if fault is None and self.scheduling is not None and s is not None:
+                fault = self._schedule(s, now_s)
             if fault is not None:
                 self._fault(now_s, *fault)
         elif self._auto_arm_pending and safety.state is LoopState.DISARMED:
@@ -259,6 +266,29 @@ class LoopRunner:
                 if self.n_ticks is not None:
                     self._end_tick = k + self.n_ticks
         return safety.state is LoopState.ARMED
+
+    def _schedule(self, s, now_s: float) -> tuple[str, str] | None:
+        """The mu estimate (a fault near self-locking), then the gain set it asks for, bumplessly."""
+        sch = self.scheduling
+        fault = sch.observe(s)
+        if fault is not None:
+            return fault
+        switch = sch.switch()
+        if switch is not None:
+            j, params = switch
+            self.retune_bumpless(params)
+            self.event(now_s, INFO, "gains", f"scheduled set {j} (mu {sch.scheduler.mus[j]:g}) at mu estimate "
+                                             f"{sch.mu_estimate:.4f}")
+        return None
+
+    def retune_bumpless(self, params) -> None:
+        """New controller parameters between two ticks, bumplessly: the coefficients change and,
+        while armed, the memories are set so that the next output continues from the last one
+        (a new kp with a setpoint weight < 1 would otherwise step the P term)."""
+        pid, s = self.pid, self.cycle.sample
+        pid.retune(params)
+        if self.safety.state is LoopState.ARMED and s is not None:
+            pid.initialize(self.cycle.setpoint_n, s.force_n, pid.voltage_cmd_v)
 
     def _update_and_write(self, armed: bool, run_time_s: float, now_s: float, perf) -> tuple[float, float, bool]:
         """The controller's command (armed) or the disarmed hold (0 V); returns (u, t_write, armed)."""
@@ -286,7 +316,8 @@ class LoopRunner:
                             pid.p_term_v if armed else 0.0, pid.i_term_v if armed else 0.0,
                             pid.d_term_v if armed else 0.0, pid.saturated and armed, late_us, compute_us,
                             overruns) + self.driver.alive_counters()
-                           + (_STATE_CODE[self.safety.state], armed)
+                           + (_STATE_CODE[self.safety.state], armed,
+                              NAN if self.scheduling is None else self.scheduling.mu_estimate)
                            + (tuple(x) if x is not None else _NO_PLANT))
 
     def _record_final(self, k: int) -> None:

@@ -33,6 +33,7 @@ TICK_FIELDS: tuple[str, ...] = (
     "command_alive_counter",
     "loop_state",
     "output_enabled",
+    "mu_estimate",
     "x_w_m",
     "v_w_mps",
     "theta_m_rad",

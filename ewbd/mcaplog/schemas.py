@@ -52,6 +52,7 @@ FIELD_TYPES: dict[str, str] = {
     "command_alive_counter": "int8",
     "loop_state": "uint8",
     "output_enabled": "bool",
+    "mu_estimate": "float64",
     "tick": "int64",
     "lateness_us": "float32",
     "compute_us": "float32",
@@ -84,6 +85,7 @@ _UNITS = {
     "command_alive_counter": "E2E alive counter of the command frame sent (-1: no bus)",
     "loop_state": "loop state: 0 disarmed, 1 armed, 2 fault",
     "output_enabled": "driver output enabled by this command (false: the safe state)",
+    "mu_estimate": "pad friction estimate (gain scheduling; NaN: none)",
     "x_w_m": "true wedge position [m] (model backend)",
     "v_w_mps": "true wedge velocity [m/s] (model backend)",
     "theta_m_rad": "true motor angle [rad] (model backend)",
@@ -113,7 +115,7 @@ CONTROL = TopicSpec(
     "/ewb/control",
     "ewb_msgs/msg/Control",
     ("setpoint_n", "error_n", "voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated",
-     "command_alive_counter", "loop_state", "output_enabled"),
+     "command_alive_counter", "loop_state", "output_enabled", "mu_estimate"),
 )
 LOOP = TopicSpec("/ewb/loop", "ewb_msgs/msg/Loop", ("tick", "lateness_us", "compute_us", "overruns"))
 PLANT = TopicSpec(

@@ -244,7 +244,7 @@ class Service:
                 err = exc.errors()[0]
                 where = ".".join(str(p) for p in err["loc"]) or "controller"
                 return {"ok": False, "error": f"{name} refused: {where}: {err['msg']}"}
-            self._retune(runner, params)
+            runner.retune_bumpless(params)
             # the next log file's config metadata shows the effective values, exactly
             self.raw = copy.deepcopy(self.raw)
             self.raw.setdefault("controller", {}).update(changes)
@@ -252,16 +252,6 @@ class Service:
             runner.event(now_s, WARNING, name, text)
             return {"ok": True, **{f"controller.{k}": v for k, v in changes.items()}}
         return {"ok": False, "error": f"unknown command {name}"}
-
-    @staticmethod
-    def _retune(runner, params) -> None:
-        """New controller parameters between two ticks, bumplessly: the coefficients change and,
-        while armed, the memories are set so that the next output continues from the last one
-        (a new kp with a setpoint weight < 1 would otherwise step the P term)."""
-        pid, s = runner.pid, runner.cycle.sample
-        pid.retune(params)
-        if runner.safety.state is LoopState.ARMED and s is not None:
-            pid.initialize(runner.cycle.setpoint_n, s.force_n, pid.voltage_cmd_v)
 
     # ------------------------------------------------------------------ supervisor
     def _describe(self) -> str:
