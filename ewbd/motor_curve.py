@@ -152,6 +152,7 @@ def plot(c: dict, path: str) -> None:
         ax.set_ylabel("speed rpm", color="b")
         ax2 = ax.twinx()
         ax2.plot(T, cv["current_a"], "r", label="current A")
+        ax2.plot(T, cv["input_power_w"], color="orange", label="input power W")
         ax2.plot(T, cv["output_power_w"], "g", label="output power W")
         ax2.plot(T, cv["efficiency_pct"], "m", label="efficiency %")
         ax2.set_ylabel("current A, power W, efficiency %")
@@ -169,7 +170,7 @@ def plot(c: dict, path: str) -> None:
                     ax.annotate(f"{r['label']} (datasheet) {q['speed_rpm']['error_pct']:+.1f} %",
                                 (r["torque_nm"], q["speed_rpm"]["datasheet"]), textcoords="offset points",
                                 xytext=(6, 6), fontsize=8)
-                for qq, col in (("input_power_w", "r"), ("efficiency_pct", "m"), ("output_power_w", "g"),
+                for qq, col in (("input_power_w", "orange"), ("efficiency_pct", "m"), ("output_power_w", "g"),
                                 ("current_a", "r")):
                     if qq in q:
                         ax2.plot([r["torque_nm"]], [q[qq]["datasheet"]], "x", color=col, ms=9, mew=2)
