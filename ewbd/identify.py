@@ -493,9 +493,9 @@ def fit(rec: Record, model: str = "motor", geometry: dict | None = None) -> dict
     return {"model": model, "profile": rec.profile, "backend": rec.backend, "rate_hz": 1.0 / rec.dt_s,
             "samples": int(len(rec.u_v)), "fit_samples": n_fit, "validation_samples": int(len(rec.u_v) - n_fit),
             "estimates": estimates, "not_identifiable": not_ident, "assumptions": assumptions,
-            "vaf_pct": float(min(v for v in vafs.values() if math.isfinite(v))) if any(
-                math.isfinite(v) for v in vafs.values()) else float("nan"),
-            "vaf_pct_by_channel": vafs,
+            # JSON has no NaN: a channel without a VAF (no variance in the validation segment) is null
+            "vaf_pct": min((v for v in vafs.values() if math.isfinite(v)), default=None),
+            "vaf_pct_by_channel": {k: (v if math.isfinite(v) else None) for k, v in vafs.items()},
             "delay_s": float(p["tau"]), "current_offset_a": float(p["i_off"]),
             "_signals": {"t_s": rec.t_s, "i_meas": rec.i_a, "i_sim": preds[0], "w_meas": w_meas, "w_sim": w_sim,
                          "u_v": rec.u_v, "split_s": n_fit * rec.dt_s}}
@@ -529,8 +529,9 @@ def format_result(res: dict) -> str:
         lines.append(f"  {key:<40} {e['value']:12.5g}  +- {e['stderr']:.3g}  ({rel:.2f} %)")
     for key in res["not_identifiable"]:
         lines.append(f"  {key:<40} {'not identifiable':>12}  (the data cannot determine it)")
-    by = ", ".join(f"{k} {v:.2f} %" for k, v in res["vaf_pct_by_channel"].items())
-    lines.append(f"  VAF on the validation segment: {res['vaf_pct']:.2f} % ({by}); input delay "
+    by = ", ".join(f"{k} {v:.2f} %" if v is not None else f"{k} -" for k, v in res["vaf_pct_by_channel"].items())
+    vaf = f"{res['vaf_pct']:.2f} %" if res["vaf_pct"] is not None else "-"
+    lines.append(f"  VAF on the validation segment: {vaf} ({by}); input delay "
                  f"{res['delay_s'] * 1e3:.2f} ms, current offset {res['current_offset_a'] * 1e3:.1f} mA")
     lines += [f"  assumption: {a}" for a in res["assumptions"]]
     return "\n".join(lines)
@@ -538,7 +539,8 @@ def format_result(res: dict) -> str:
 
 def snippet(res: dict) -> str:
     """A config snippet with the identified values (merge it with --config)."""
-    lines = [f"# ewbd identify ({res['model']} model) from {res['profile']}: VAF {res['vaf_pct']:.2f} %",
+    vaf = f"{res['vaf_pct']:.2f} %" if res["vaf_pct"] is not None else "-"
+    lines = [f"# ewbd identify ({res['model']} model) from {res['profile']}: VAF {vaf}",
              "# not identifiable (kept from the base config): " + (", ".join(res["not_identifiable"]) or "none"),
              "plant:"]
     for key, e in res["estimates"].items():
@@ -565,7 +567,7 @@ def plot(res: dict, path: str) -> None:
         a.axvline(s["split_s"], color="grey", ls="--", lw=0.8)
         a.grid(alpha=0.3)
     ax[1].legend(loc="upper right")
-    ax[0].set_title(f"ewbd identify: fit | validation (VAF {res['vaf_pct']:.1f} %)")
+    ax[0].set_title(f"ewbd identify: fit | validation (VAF {res['vaf_pct'] or float('nan'):.1f} %)")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
