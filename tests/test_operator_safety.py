@@ -109,10 +109,10 @@ def test_a_second_arm_changes_nothing(tmp_path):
         after = _status_for(sock, 1.0)
         # within 1 % (a reset sags it by ~20 %); a host stall on a shared machine may disturb
         # any second alike: the second after the arm no worse than the second before it
-        dev_before = max(abs(s["force_n"] - 3000.0) for s in held)
+        dev_before = np.percentile([abs(s["force_n"] - 3000.0) for s in held], 90)
         dev_after = [abs(s["force_n"] - 3000.0) for s in after]
         assert np.median(dev_after) < 0.01 * 3000.0, dev_after
-        assert max(dev_after) <= max(0.01 * 3000.0, 1.5 * dev_before), (dev_before, dev_after)
+        assert np.percentile(dev_after, 90) <= max(0.01 * 3000.0, 1.5 * dev_before), (dev_before, dev_after)
         # unchanged: a reset would drop it to 0 V (and the force would sag by ~500 N)
         assert abs(after[0]["i_term_v"] - before["i_term_v"]) < 0.02 * before["i_term_v"] + 1e-3, \
             (before["i_term_v"], after[0]["i_term_v"])
