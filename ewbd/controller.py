@@ -109,6 +109,22 @@ class PID:
             setattr(self, name, getattr(fresh, name))
         self.params = params
 
+    def retune_bumpless(self, params: ControllerParams, setpoint_n: float) -> None:
+        """New parameters between two periods without a bump (gain scheduling, ``ewbctl gains``):
+        the state is rewritten as the new controller would have left it after the last period,
+        with the last period's inputs (``setpoint_n``, and the measurement its error implies)
+        and its output: the derivative filter scaled to the new gain (its steady state for the
+        slope it sees), the integral taking the rest. So the output continues, and moves on
+        as the new controller moves it."""
+        kd_old, u = self.params.kd, self.voltage_cmd_v
+        self.retune(params)
+        r, y = setpoint_n, setpoint_n - self._e_prev
+        d = self.d_term_v * (params.kd / kd_old) if kd_old != 0.0 else 0.0
+        p = self._kp * (self._b * r - y)
+        self.p_term_v, self.d_term_v = p, d
+        self.i_term_v = u - p - d
+        self._dx_prev = self._c * r - y
+
     def coefficients(self) -> dict[str, float]:
         return {"kp": self._kp, "bi0": self.bi0, "bi1": self.bi1, "bd0": self.bd0, "bd1": self.bd1,
                 "ad1": self.ad1, "dt_s": self.dt_s, "setpoint_weight": self._b, "derivative_weight": self._c}

@@ -172,3 +172,31 @@ def test_anti_windup_recovers_fast_and_none_does_not():
     assert clamp < 2.5 and back < 2.5, (clamp, back)
     # the same bound fails without anti-windup: the integral wound up during saturation
     assert none > 2.5 and none > 1.5 * max(clamp, back), (none, clamp, back)
+
+
+def test_bumpless_retune_continues_the_output_and_then_follows_the_new_controller():
+    """retune_bumpless rewrites the state as the new controller would have left it: the next
+    output moves from the last one only by what the input's next step gives under the new
+    gains (P and D gain times the ramp's 0.3 N step), where a plain retune jumps by volts."""
+    config, _ = load_config()
+    dt = config.dt_s
+    old = PID(config.controller, dt)
+    r = 3000.0
+    y = [2950.0 + 0.3 * k for k in range(200)]  # a slow ramp: a steady D-filter output
+    for yk in y:
+        old.update(r, yk)
+    new_params = config.controller.model_copy(update={"kp": 8.6e-4, "ki": 2.4e-3, "kd": 7.1e-5,
+                                                       "tf": 3.9e-3, "setpoint_weight": 0.65})
+    u_last = old.voltage_cmd_v
+    old.retune_bumpless(new_params, r)
+    u_next = old.update(r, y[-1] + 0.3)  # the ramp goes on
+    # the jump is only what the ramp's next step gives under the new gains (kp + D gain, 0.3 N)
+    ref = PID(new_params, dt)
+    bound = (new_params.kp + ref.bd0) * 0.3 + 1e-12
+    assert abs(u_next - u_last) <= bound, (u_next - u_last, bound)
+    # a plain retune (memories kept, P term stepped by the new kp and b) jumps by volts
+    plain = PID(config.controller, dt)
+    for yk in y:
+        plain.update(r, yk)
+    plain.retune(new_params)
+    assert abs(plain.update(r, y[-1] + 0.3) - u_last) > 100 * bound

@@ -54,14 +54,14 @@ def test_gains_apply_bumplessly_and_are_logged(tmp_path):
     for key, value in tuned.items():  # exactly: repr of the float, the choice as is
         assert f"controller.{key} = {value!r}" in ev.message, (key, ev.message)
     # no bump: the command's tick-to-tick change at the switch is no larger than the loop's
-    # own tick-to-tick changes in the held state before it (plus 1 mV)
+    # own tick-to-tick changes in the held state, under the old gains and the new (plus 1 mV)
     ctl = first["/ewb/control"]
     t, u = ctl.log_time, ctl["voltage_cmd_v"]
     k = int(np.searchsorted(t, ev.log_time_ns))
     du = np.abs(np.diff(u))
-    before = du[k - 500:k - 2]
-    assert before.size > 400
-    assert du[k - 2:k + 3].max() <= before.max() + 1e-3, (du[k - 2:k + 3], before.max())
+    own = np.concatenate([du[k - 500:k - 2], du[k + 3:k + 500]])
+    assert own.size > 800
+    assert du[k - 2:k + 3].max() <= own.max() + 1e-3, (du[k - 2:k + 3], own.max())
     # the next file's metadata holds the effective values, exactly
     cfg = yaml.safe_load(read_log(new).metadata["config"]["yaml"])["controller"]
     assert {k_: cfg[k_] for k_ in tuned} == tuned

@@ -190,9 +190,11 @@ class LoopRunner:
             return (f"the loop is not on time yet: {self.on_time_ticks} of {self.arm_after_ticks} consecutive "
                     "ticks without an overrun (loop.arm_after_ticks)")
         self.source.cancel()
-        self.pid.reset()  # from rest: the previous error is zero
         if self.scheduling is not None:
-            self.scheduling.reset()
+            params = self.scheduling.reset()
+            if params is not None:
+                self.pid.retune(params)  # the gain set to start with
+        self.pid.reset()  # from rest: the previous error is zero
         self.driver.enable()
         self.safety.arm()
         self.event(t_s, INFO, "state", "armed")
@@ -270,7 +272,7 @@ class LoopRunner:
     def _schedule(self, s, now_s: float) -> tuple[str, str] | None:
         """The mu estimate (a fault near self-locking), then the gain set it asks for, bumplessly."""
         sch = self.scheduling
-        fault = sch.observe(s)
+        fault = sch.observe(s, self.cycle.setpoint_n)
         if fault is not None:
             return fault
         switch = sch.switch()
@@ -282,13 +284,12 @@ class LoopRunner:
         return None
 
     def retune_bumpless(self, params) -> None:
-        """New controller parameters between two ticks, bumplessly: the coefficients change and,
-        while armed, the memories are set so that the next output continues from the last one
-        (a new kp with a setpoint weight < 1 would otherwise step the P term)."""
-        pid, s = self.pid, self.cycle.sample
-        pid.retune(params)
-        if self.safety.state is LoopState.ARMED and s is not None:
-            pid.initialize(self.cycle.setpoint_n, s.force_n, pid.voltage_cmd_v)
+        """New controller parameters between two ticks, bumplessly (``PID.retune_bumpless``: a
+        new kp with a setpoint weight < 1 would otherwise step the P term, a new kd the D term)."""
+        if self.safety.state is LoopState.ARMED:
+            self.pid.retune_bumpless(params, self.cycle.setpoint_n)
+        else:
+            self.pid.retune(params)  # at rest: reset every tick anyway
 
     def _update_and_write(self, armed: bool, run_time_s: float, now_s: float, perf) -> tuple[float, float, bool]:
         """The controller's command (armed) or the disarmed hold (0 V); returns (u, t_write, armed)."""

@@ -57,15 +57,19 @@ class FrictionEstimator:
     def reset(self) -> None:
         self._i = self._f = None
         self._angle = self._t = None
+        self._setpoint_n: float | None = None
         self._still_since: float | None = None  # sample time since which the motor stands still
         self.speed_radps = math.nan
         self.mu = math.nan
 
-    def update(self, sample) -> float:
+    def update(self, sample, setpoint_n: float) -> float:
+        """One tick: ``setpoint_n`` is the loop's setpoint (a change of it ends a standstill)."""
         i, f, th, t = sample.current_a, sample.force_n, sample.encoder_angle_rad, sample.time_s
+        if setpoint_n != self._setpoint_n:
+            self._setpoint_n, self._still_since = setpoint_n, None
         if self._t is not None and t > self._t:
             self.speed_radps = (th - self._angle) / (t - self._t)
-            if abs(self.speed_radps) > self.max_speed:
+            if abs(self.speed_radps) > self.max_speed or self._setpoint_n is None:
                 self._still_since = None
             elif self._still_since is None:
                 self._still_since = t
@@ -88,10 +92,13 @@ class GainScheduler:
     """The gain set for a mu estimate: the set tuned nearest to it, switched only once the
     estimate is ``hysteresis_mu`` past the midpoint between two sets (no chattering)."""
 
-    def __init__(self, base: ControllerParams, sets: list[tuple[float, dict]], hysteresis_mu: float):
+    def __init__(self, base: ControllerParams, sets: list[tuple[float, dict]], hysteresis_mu: float,
+                 initial_mu: float):
         self.mus = [mu for mu, _ in sets]
         self.params = [ControllerParams.model_validate({**base.model_dump(), **changes}) for _, changes in sets]
         self.hysteresis_mu = hysteresis_mu
+        # before the first estimate: the set nearest the configured (nominal) friction
+        self.initial = min(range(len(self.mus)), key=lambda j: abs(self.mus[j] - initial_mu))
         self.active: int | None = None
 
     def choose(self, mu: float) -> int | None:
@@ -118,20 +125,26 @@ class Scheduling:
         self.estimator = FrictionEstimator(config.plant, config.dt_s, sc.estimator_time_constant_s,
                                            sc.estimator_min_force_n, sc.estimator_max_motor_speed_radps)
         self.scheduler = GainScheduler(config.controller, [(s.mu, dict(s.controller)) for s in sc.sets],
-                                       sc.switch_hysteresis_mu) if sc.sets else None
+                                       sc.switch_hysteresis_mu, config.plant.mu) if sc.sets else None
         self.self_lock_margin_mu = sc.self_lock_margin_mu
 
     @property
     def mu_estimate(self) -> float:
         return self.estimator.mu
 
-    def reset(self) -> None:
-        """From rest (at arming): a fresh estimate; the active set stays."""
+    def reset(self) -> ControllerParams | None:
+        """From rest (at arming): a fresh estimate; the set to arm with (the active one, or
+        before any, the one nearest the configured mu)."""
         self.estimator.reset()
+        if self.scheduler is None:
+            return None
+        if self.scheduler.active is None:
+            self.scheduler.active = self.scheduler.initial
+        return self.scheduler.params[self.scheduler.active]
 
-    def observe(self, sample) -> tuple[str, str] | None:
+    def observe(self, sample, setpoint_n: float) -> tuple[str, str] | None:
         """Update the estimate; a fault (kind, cause) when it is near self-locking."""
-        mu = self.estimator.update(sample)
+        mu = self.estimator.update(sample, setpoint_n)
         limit = self.estimator.tan_alpha - self.self_lock_margin_mu
         if mu >= limit:
             return "self_locking", (f"pad friction estimate mu {mu:.4f} within {self.self_lock_margin_mu:g} of "
