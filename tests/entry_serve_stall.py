@@ -25,7 +25,7 @@ from ewbd.cli import main
 from ewbd.loop.cycle import ControlCycle
 
 STALL_EVERY_START = "/run/ewbd-test/stall-every-start"
-STALL_AFTER_TICKS = 200  # 1 s at the guest's 200 Hz: well after READY (sent at the first status period)
+STALL_AFTER_TICKS = 100  # 1 s at the guest's 100 Hz: well after READY (sent at the first status period)
 
 stall_now = threading.Event()
 stall_after = STALL_AFTER_TICKS if os.path.exists(STALL_EVERY_START) else None

@@ -18,6 +18,7 @@ from tests.harness.fixtures import systemd_guest, unavailable  # noqa: F401  (fi
 from tests.harness.systemd import SystemdHarnessError, journal_lines
 
 FORCE_N = 2000.0
+GUEST_RATE_HZ = 100  # loop.rate_hz of tests/harness/systemd/ewbd-guest.yaml
 FORCE_DEL_N = 1000.0
 TIMEOUT_STOP_S = 15.0  # TimeoutStopSec= of systemd/ewbd.service
 
@@ -70,9 +71,9 @@ def test_active_only_after_ready(run):
 
 
 def test_status_line_in_systemctl_status(run):
-    assert re.search(r'Status: "disarmed; 200 Hz; tick \d+; overruns \d+; setpoint 0 N; log ewbd-\S+\.mcap"',
+    assert re.search(rf'Status: "disarmed; {GUEST_RATE_HZ} Hz; tick \d+; overruns \d+; setpoint 0 N; log ewbd-\S+\.mcap"',
                      run.text("status-after-start")), run.text("status-after-start")
-    assert re.search(r'Status: "armed; 200 Hz; tick \d+; overruns \d+; setpoint 2000 N; log ewbd-\S+\.mcap"',
+    assert re.search(rf'Status: "armed; {GUEST_RATE_HZ} Hz; tick \d+; overruns \d+; setpoint 2000 N; log ewbd-\S+\.mcap"',
                      run.text("status-armed")), run.text("status-armed")
 
 

@@ -5,9 +5,10 @@
 # tests/test_vcan_e2e.py and tests/test_faults_vcan.py, the CAN timeouts above theirs (below).
 # Never the rig's settings.
 loop:
-  rate_hz: 200.0
-  arm_after_ticks: 20            # the rig's 100 ticks at 1 kHz are 0.1 s; 20 ticks are 0.1 s at 200 Hz. The guest
-                                 # overruns ~8 % of its ticks (bursty): 100 in a row took up to ~30 s of retries
+  rate_hz: 100.0                 # at 200 Hz (the vcan tests' rate) the guest overran 8-12 % of its ticks even on
+                                 # an idle host, no headroom: on a loaded host the firmware-sim was starved
+                                 # for 0.5-1.1 s while armed (faults). 100 Hz halves the load of both processes
+  arm_after_ticks: 10            # the rig's 100 ticks at 1 kHz are 0.1 s; 10 ticks are 0.1 s at 100 Hz
   realtime:
     cpu_affinity: [0]            # the guest's only CPU (the example's [1] does not exist there)
 can:

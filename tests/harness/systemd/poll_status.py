@@ -34,4 +34,4 @@ while True:
     if time.monotonic() > end:
         print(json.dumps(last))
         sys.exit(1)
-    time.sleep(0.2)
+    time.sleep(0.5)  # each request takes the daemon's GIL: the guest has one CPU
