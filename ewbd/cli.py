@@ -310,7 +310,7 @@ def add_firmware_sim_parser(subparsers) -> None:
 #: second): their parsers are built only for their own command or for --help, so that `ewbd run`
 #: and `ewbd report` do not pay for them at start-up
 LAZY_COMMANDS = {"tune": "ewbd.tune", "robustness": "ewbd.tune", "identify": "ewbd.identify", "motor-curve": "ewbd.identify",
-                 "replay": "ewbd.replay"}
+                 "replay": "ewbd.replay", "can-export": "ewbd.canlog"}
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:

@@ -177,7 +177,7 @@ def new_logger(path: Path, config: EwbdConfig, raw_config: dict, pid: PID, drive
     return McapLogger(path, metadata=meta, attachments=attachments, with_plant=driver.plant_state() is not None,
                       blocking=blocking, batch_ticks=config.logging.batch_ticks,
                       max_queued_batches=config.logging.max_queued_batches, keep_columns=keep_columns,
-                      live_socket=live_socket)
+                      live_socket=live_socket, with_bus=hasattr(driver, "take_frames"))
 
 
 def make_runner(config: EwbdConfig, driver, pid: PID, programme: Profile | None, *, fast: bool,
@@ -279,7 +279,8 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
     if stats is not None:
         summary["logger"] = {"ticks_logged": stats.ticks_logged, "ticks_dropped": stats.ticks_dropped,
                              "batches_dropped": stats.batches_dropped, "events_logged": stats.events_logged,
-                             "bytes_written": stats.bytes_written, "writer_error": stats.writer_error}
+                             "bytes_written": stats.bytes_written, "writer_error": stats.writer_error,
+                             "bus_frames_logged": stats.frames_logged, "bus_frames_dropped": stats.frames_dropped}
         summary["log_data"] = stats.log  # what the file holds, in memory (not JSON: cmd_run takes it out)
     if live is not None:
         summary["live"] = {**live, "dropped": getattr(stats, "live_dropped", 0)}

@@ -178,8 +178,8 @@ def run_time_changes(log) -> list[Change]:
     for e in log.events:
         if e.name in ("set", "gains"):
             update = {k: ast.literal_eval(v) for k, v in _SET.findall(e.message)}
-            if update:
-                out.append(Change(e.log_time_ns, e.name, update, e.message))
+            # a change whose values the event does not carry (e.g. "scheduled set 2 ...") cannot be replayed
+            out.append(Change(e.log_time_ns, e.name if update else "unknown", update, e.message))
         elif e.name == "controller":  # the parameter set a rotated file starts with
             try:
                 params = json.loads(e.message)
@@ -217,6 +217,7 @@ class ReplayResult:
     changes: list[dict] = field(default_factory=list)
     overrides: list[str] = field(default_factory=list)
     truncated: bool = False
+    unreplayable: list[dict] = field(default_factory=list)  # run-time changes whose values the log lacks
 
     def summary(self) -> dict:
         c = self.compared
@@ -242,6 +243,7 @@ class ReplayResult:
             "max_diff_at_s": None if worst is None or absd.max() == 0 else (int(t.log_time_ns[worst]) - t0) / 1e9,
             "terms_max_abs_diff_v": terms,
             "run_time_changes": self.changes,
+            "unreplayable_changes": self.unreplayable,
             "overrides": self.overrides,
             "truncated": self.truncated,
         }
@@ -260,6 +262,7 @@ def replay(path: str, config_file: str | None = None, overrides: list[str] | Non
 
     changes = run_time_changes(log)
     applied: list[dict] = []
+    unreplayable: list[dict] = []
     skipped = skipped_after(log)
     n = len(ticks)
     lt, tk = ticks.log_time_ns, ticks.tick
@@ -299,14 +302,20 @@ def replay(path: str, config_file: str | None = None, overrides: list[str] | Non
                 if armed_now:
                     pid.reset()  # arming starts from rest
                 continue
+            if ch.kind == "unknown":
+                unreplayable.append({"t_s": (ch.log_time_ns - int(lt[0])) / 1e9, "tick": int(tk[k]), "change": ch.text})
+                continue
             upd = {key: v for key, v in ch.update.items() if f"controller.{key}" not in user_keys}
+            params = ControllerParams.model_validate({**pid.params.model_dump(), **upd}) if upd else pid.params
+            if ch.kind != "controller" and armed_now and k > 0 and follows[k]:
+                # the loop's bumpless retune (LoopRunner.retune_bumpless): the same PID method, with the
+                # setpoint of the tick before
+                pid.retune_bumpless(params, float(sp[k - 1]))
+            elif upd:
+                pid.retune(params)
             if upd:
-                pid.retune(ControllerParams.model_validate({**pid.params.model_dump(), **upd}))
                 applied.append({"t_s": (ch.log_time_ns - int(lt[0])) / 1e9, "tick": int(tk[k]), "change": ch.text,
                                 "applied": upd})
-            if ch.kind != "controller" and armed_now and k > 0 and follows[k]:
-                # ewbd serve's bumpless retune: the next output continues from the last one
-                pid.initialize(float(sp[k - 1]), float(f[k - 1]), pid.voltage_cmd_v)
         setpoint[0] = float(sp[k])
         driver.sample = TelemetrySample(lt[k] / 1e9, float(cur[k]), int(cnt[k]), float(ang[k]), float(f[k]),
                                         _STATE_OK, 0, bool(enabled[k]))
@@ -329,7 +338,7 @@ def replay(path: str, config_file: str | None = None, overrides: list[str] | Non
         rec[k] = driver.commanded_v
         compared[k] = True
     return ReplayResult(path, ticks, rec, {"p": p_t, "i": i_t, "d": d_t}, compared, seeds, gaps, applied, overrides,
-                        log.truncated)
+                        log.truncated, unreplayable)
 
 
 def format_summary(s: dict) -> str:
@@ -339,6 +348,9 @@ def format_summary(s: dict) -> str:
     lines.append("  config: the log's own" + (f", with {', '.join(s['overrides'])}" if s["overrides"] else ""))
     for ch in s["run_time_changes"]:
         lines.append(f"  run-time change at {ch['t_s']:.3f} s (tick {ch['tick']}): {ch['change']}")
+    for ch in s["unreplayable_changes"]:
+        lines.append(f"  warning: change at {ch['t_s']:.3f} s (tick {ch['tick']}) not in the log with its values, "
+                     f"not replayed: {ch['change']}")
     if s["bit_exact"]:
         lines.append("  voltage command: recomputed = recorded, bit for bit (max |difference| 0 V)")
     else:

@@ -87,6 +87,7 @@ class FrameSender:
         self.tx_errors = 0
         self.last_tx_error: str | None = None
         self.net_down = False  # the last send failed with ENETDOWN (the interface went down)
+        self.on_sent = None  # called with each frame sent (the daemon logs the raw bus: ewbd/canlog.py)
 
     def send(self, name: str, signals: dict) -> bool:
         counter = self.counters[name]
@@ -103,6 +104,8 @@ class FrameSender:
         self.net_down = False
         self.counters[name] = (counter + 1) & 0x0F
         self.tx_frames += 1
+        if self.on_sent is not None:
+            self.on_sent(msg)
         return True
 
     def last_counter(self, name: str) -> int:

@@ -34,6 +34,7 @@ from typing import Any
 
 from ewbd.drivers.base import DriverHealth, DriverState, MotorDriver, TelemetrySample, register
 from ewbd.drivers.can_errors import BUS_ERROR_ACTIVE, BUS_ERROR_PASSIVE, BUS_ERROR_WARNING, BUS_OFF, BusErrors
+from ewbd.canlog import FrameRecorder
 from ewbd.drivers.can_link import E2EReceiver, LinkCounters
 from ewbd.errors import EwbdError, InterfaceError
 from firmware_protocol import DRIVER_NODE, PC_NODE, EncoderUnwrapper, get_protocol
@@ -106,6 +107,7 @@ class SocketCanDriver(MotorDriver):
                                           if n.endswith("_EStop"))
         self._v_lo, self._v_hi = proto.signal_range("PC_DriverCmd", "Cmd_Voltage")
         self.last_voltage_v = 0.0
+        self.frames = FrameRecorder()  # the raw bus of the current tick (ewbd/canlog.py)
         self._reset_rx_state()
 
     # ------------------------------------------------------------------ state
@@ -133,7 +135,8 @@ class SocketCanDriver(MotorDriver):
         out = {**asdict(self.link), **asdict(self.errors)}
         out.pop("last_error_frame")
         s = self.sender
-        out.update(tx_frames=s.tx_frames if s else 0, tx_errors=s.tx_errors if s else 0)
+        out.update(tx_frames=s.tx_frames if s else 0, tx_errors=s.tx_errors if s else 0,
+                   raw_frames_not_logged=self.frames.dropped)
         return out
 
     def active_faults(self) -> list[str]:
@@ -153,6 +156,7 @@ class SocketCanDriver(MotorDriver):
         except BusUnavailable as exc:
             raise InterfaceError(str(exc)) from None
         self.sender = FrameSender(self.bus, PC_NODE, self.proto)
+        self.sender.on_sent = self.frames.sent  # the raw bus, both directions, into the log
         self._clock_offset = _realtime_minus_monotonic()
         self._reset_rx_state()
         self._enabled = False
@@ -258,10 +262,12 @@ class SocketCanDriver(MotorDriver):
         handle = self._handle
         link = self.link
         tlm_before = link.telemetry_frames
+        received = self.frames.received
         while True:
             msg = recv(0.0)
             if msg is None:
                 break
+            received(msg)
             handle(msg)
         if link.telemetry_frames != tlm_before:
             s = self._tlm_signals
@@ -275,6 +281,11 @@ class SocketCanDriver(MotorDriver):
                                            s["Tlm_ClampForce"], DriverState(s["Tlm_DriverState"]), fault,
                                            bool(s["Tlm_OutputEnabled"]))
         return self._sample
+
+    def take_frames(self) -> bytes:
+        """The frames received and sent since the last call, packed (ewbd/canlog.py): the loop hands
+        them to the log with its tick."""
+        return self.frames.take()
 
     def sample_age_s(self, now_s: float) -> float:
         t = self._tlm_time

@@ -44,6 +44,9 @@ class LogSink:
     def log_event(self, log_time_ns: int, level: int, name: str, message: str) -> None:
         """One /ewb/events entry. Any thread."""
 
+    def log_frames(self, frames: bytes) -> None:
+        """The raw bus frames of a tick (packed ``ewbd.canlog.FRAME_STRUCT`` records). Loop thread only."""
+
     def flush_pending(self) -> None:
         """Hand the loop-side batch over now (loop thread; before the sink is swapped out)."""
 
@@ -155,6 +158,8 @@ class LoopRunner:
         self._wr = _Ring(stats_capacity)
         self.report = LoopReport()
         self.tick_count = 0  # read by watchdog monitors: progress of the loop
+        # a bus backend's raw frames, for a sink that logs them (a sink without log_frames: none)
+        self._take_frames = getattr(self.driver, "take_frames", None) if hasattr(sink, "log_frames") else None
         self.overruns = 0    # read by status reporters
         self.start_s = 0.0
         self.wall0_s = time.perf_counter()
@@ -320,6 +325,10 @@ class LoopRunner:
                            + (_STATE_CODE[self.safety.state], armed,
                               NAN if self.scheduling is None else self.scheduling.mu_estimate)
                            + (tuple(x) if x is not None else _NO_PLANT))
+        if self._take_frames is not None:  # the raw bus of this tick, with it
+            frames = self._take_frames()
+            if frames:
+                self.sink.log_frames(frames)
 
     def _record_final(self, k: int) -> None:
         """The safe-state command as the log's last /ewb/control message: the log shows how it ended."""

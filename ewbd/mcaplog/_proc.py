@@ -186,6 +186,7 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
 
     hooks = cfg.get("test_hooks") or {}
     ticks_logged = events_logged = ticks_discarded = events_discarded = 0
+    frames_logged = frames_discarded = 0
     error: str | None = None
     f = raw = None
     shm_fd = os.open(cfg["shm_path"], os.O_RDWR)
@@ -219,6 +220,11 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
             channels.append((w.register_channel(spec.topic, MESSAGE_ENCODING, sid), spec))
         lsid = w.register_schema(LOG_SCHEMA_NAME, SCHEMA_ENCODING, schema_bytes(LOG_SCHEMA))
         ev_chan = w.register_channel(EVENTS_TOPIC, MESSAGE_ENCODING, lsid)
+        can_chan = None
+        if cfg.get("with_bus"):  # the raw bus (ewbd/canlog.py)
+            from ewbd.canlog import CAN_SCHEMA_NAME, CAN_TOPIC, FRAME_SCHEMA, encode_frames
+            csid = w.register_schema(CAN_SCHEMA_NAME, SCHEMA_ENCODING, schema_bytes(FRAME_SCHEMA))
+            can_chan = w.register_channel(CAN_TOPIC, MESSAGE_ENCODING, csid)
         w.flush()
         encoder = TickEncoder(channels)
         fast = None
@@ -267,6 +273,8 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
             if error is not None:
                 if kind == _ring.KIND_TICKS:
                     ticks_discarded += len(payload) // TICK_SIZE
+                elif kind == _ring.KIND_FRAMES:
+                    frames_discarded += len(payload) // 22  # ewbd.canlog.FRAME_SIZE
                 else:
                     events_discarded += 1
                 continue
@@ -287,6 +295,12 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
                                 sequence=0,
                             )
                     ticks_logged += enc.n_ticks
+                elif kind == _ring.KIND_FRAMES:
+                    if can_chan is not None:  # one CDR message per frame, at its own time
+                        times, bodies = encode_frames(payload)
+                        for t, body in zip(times.tolist(), bodies):
+                            w.add_message(can_chan, t, body, t)
+                        frames_logged += len(bodies)
                 else:
                     t, level, name, msg = _ring.unpack_event(payload)
                     live.event(payload)
@@ -345,6 +359,8 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
                     "writer_error": error,
                     "kept": kept.result() if error is None else None,
                     "live_dropped": live.dropped,
+                    "frames_logged": frames_logged,
+                    "frames_discarded": frames_discarded,
                 },
             )
         )

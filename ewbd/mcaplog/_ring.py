@@ -13,6 +13,7 @@ import struct
 
 KIND_TICKS = 1
 KIND_EVENT = 2
+KIND_FRAMES = 3  # raw bus frames (ewbd.canlog.FRAME_STRUCT records)
 HEADER = 128
 _SLOT_HDR = struct.Struct("<II")
 _U64 = struct.Struct("<Q")

@@ -39,6 +39,8 @@ class LoggerStats:
     writer_error: str | None = None
     fast_path: bool = False
     live_dropped: int = 0  # batches and events the writer could not hand to the live view (ewbd/live.py)
+    frames_logged: int = 0  # raw bus frames written (/ewb/can: ewbd/canlog.py)
+    frames_dropped: int = 0
     #: with ``keep_columns``: what the file holds for the step table (a LogData of the ticks
     #: and events written; None if the run was too long to keep or the writer failed)
     log: object | None = None
@@ -75,6 +77,7 @@ class McapLogger:
         _test_hooks: dict | None = None,
         keep_columns: bool = False,
         live_socket: str | None = None,
+        with_bus: bool = False,
         _public_api_only: bool = False,
     ):
         if batch_ticks < 1 or max_queued_batches < 1:
@@ -94,6 +97,9 @@ class McapLogger:
         self._public_api_only = _public_api_only
         self.keep_columns = keep_columns  # the writer hands back what it wrote (`ewbd run`'s step table)
         self.live_socket = live_socket
+        self.with_bus = with_bus  # a bus backend: the raw frames go to /ewb/can
+        self._frames = bytearray()  # the raw frames of the current batch
+        self._frames_dropped = 0
         self.slot_size = max(8 + batch_ticks * TICK_SIZE, 8192)
         self._buf = bytearray(batch_ticks * TICK_SIZE)
         self._polls = 0
@@ -167,6 +173,7 @@ class McapLogger:
             "keep_columns": self.keep_columns,
             "lower_priority": not self.blocking,  # blocking = --fast: nothing to protect, the loop waits
             "live_socket": self.live_socket,  # the live view's datagram socket (ewbd/live.py), or None
+            "with_bus": self.with_bus,
         }
         try:
             wp = _spawn.take()
@@ -219,7 +226,23 @@ class McapLogger:
         if self._n:
             self._handover()
 
+    def log_frames(self, frames: bytes) -> None:
+        """Raw bus frames (packed FRAME_STRUCT records), handed over with the tick batch. Loop thread only."""
+        self._frames += frames
+
+    def _handover_frames(self) -> None:
+        """The batch's frames first (the writer keeps them before the ticks), in slots of whole frames."""
+        from ewbd.canlog import FRAME_SIZE
+        data, step = bytes(self._frames), (self.slot_size - 8) // FRAME_SIZE * FRAME_SIZE
+        self._frames.clear()
+        for off in range(0, len(data), step):
+            part = data[off:off + step]
+            if not self._publish(_ring.KIND_FRAMES, part):
+                self._frames_dropped += len(part) // FRAME_SIZE
+
     def _handover(self) -> None:
+        if self._frames:
+            self._handover_frames()
         n, off = self._n, self._off
         self._n = 0
         self._off = 0
@@ -332,6 +355,8 @@ class McapLogger:
             writer_error=self._error,
             fast_path=self.fast_path,
             live_dropped=done.get("live_dropped", 0),
+            frames_logged=done.get("frames_logged", 0),
+            frames_dropped=self._frames_dropped + done.get("frames_discarded", 0),
             log=self._kept_log(done.get("kept")),
         )
         return self._stats

@@ -49,6 +49,9 @@ class RotatingSink(LogSink):
     def log_event(self, log_time_ns: int, level: int, name: str, message: str) -> None:
         self.current.log_event(log_time_ns, level, name, message)
 
+    def log_frames(self, frames: bytes) -> None:
+        self.current.log_frames(frames)
+
     def flush_pending(self) -> None:
         self.current.flush_pending()
 
