@@ -33,8 +33,9 @@ the measured current and angle carry noise and quantization: equation error regr
 on them (and on their derivatives) and is biased by that noise; output error simulates
 from the known input, so noise enters only the residual. Residuals of current and angle
 are weighted by their own residual RMS (re-estimated once: approximately maximum
-likelihood for Gaussian noise). Standard errors: the Gauss-Newton covariance
-s^2 (J^T J)^-1 at the optimum, propagated to the config keys by the delta method. A
+likelihood for Gaussian noise). Standard errors: the sandwich covariance at the optimum
+(finite-difference Jacobian; Newey-West long-run covariance of the score, since the residuals
+are correlated in time), propagated to the config keys by the delta method. A
 parameter whose relative standard error exceeds ``IDENTIFIABLE_REL_STDERR`` (or that ran
 to its bound) is reported in ``not_identifiable``, without a number. The fit uses the first
 ``FIT_FRACTION`` of the record; the variance accounted for (VAF) is computed on the rest,
@@ -323,6 +324,34 @@ def _jacobian(resid, x: np.ndarray, r0: np.ndarray, lo: list[float], hi: list[fl
     return J
 
 
+def _hac_covariance(J: np.ndarray, r: np.ndarray, masks: list[np.ndarray], m: int) -> np.ndarray:
+    """Parameter covariance robust to residuals correlated in time (Newey-West, Bartlett weights).
+
+    Residuals are rarely white here: an input the log reconstructs only approximately (a bus
+    stall), quantization, unmodelled effects all leave bursts that last a time constant. The
+    Gauss-Newton covariance (J^T J)^-1 s^2 would then claim far too much; the sandwich
+    B S B with B = (J^T J)^-1 and S the long-run covariance of the score g_t = sum over
+    channels of J_t r_t (per sample time, so the channels' common bursts count once) does
+    not. Bandwidth: three integrated autocorrelation times of the worst channel, >= 10."""
+    p = J.shape[1]
+    g = np.zeros((m, p))
+    a = 0
+    for mask in masks:  # the stacked residuals, channel by channel, back onto the time grid
+        k = np.flatnonzero(mask)
+        g[k] += J[a:a + len(k)] * r[a:a + len(k), None]
+        a += len(k)
+    taus = [_integrated_autocorrelation(r[lo:hi]) for lo, hi in _spans(masks)]
+    lag = int(min(max(10, 3 * max(taus)), m // 10))
+    S = g.T @ g
+    for l in range(1, lag + 1):
+        w = 1.0 - l / (lag + 1.0)
+        G = g[l:].T @ g[:-l]
+        S += w * (G + G.T)
+    B = np.linalg.pinv(J.T @ J)
+    dof = max(len(r) - p, 1)
+    return B @ S @ B * (len(r) / dof)
+
+
 def _spans(masks: list[np.ndarray]) -> list[tuple[int, int]]:
     """Index spans of each channel's residuals in the stacked residual vector."""
     out, a = [], 0
@@ -423,13 +452,8 @@ def fit(rec: Record, model: str = "motor", geometry: dict | None = None) -> dict
     x = sol.x
     r = sol.fun
     Jm = _jacobian(resid, x, r, lo, hi)
-    dof = max(len(r) - len(x), 1)
-    # residuals that are correlated in time carry fewer independent samples than their count:
-    # inflate the covariance by the largest integrated autocorrelation time of a channel
-    taus = [_integrated_autocorrelation(r[a:b]) for a, b in _spans(valid)]
-    s2 = float(r @ r) / dof * max(taus)
     try:
-        cov = np.linalg.pinv(Jm.T @ Jm) * s2
+        cov = _hac_covariance(Jm, r, valid, len(rec.u_v))
     except np.linalg.LinAlgError:
         cov = np.full((len(x), len(x)), np.inf)
     at_bound = [i < n_log and (abs(x[i] - lo[i]) < 1e-3 or abs(x[i] - hi[i]) < 1e-3) for i in range(len(x))]
