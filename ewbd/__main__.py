@@ -1,3 +1,3 @@
-from ewbd.cli import main
+from ewbd.cli import entry
 
-raise SystemExit(main())
+entry()

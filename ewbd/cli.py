@@ -118,9 +118,6 @@ def _live_view(args) -> tuple[str, int] | None:
 def cmd_run(args) -> int:
     from datetime import datetime, timezone
 
-    if args.log != "none":  # its interpreter and imports overlap ours (config, backend); unused if refused
-        from ewbd.mcaplog._spawn import start_ahead
-        start_ahead()
     from ewbd import daemon
     from ewbd.errors import RunFaulted
     from ewbd.profiles import parse_profile
@@ -401,3 +398,23 @@ def main(argv: list[str] | None = None) -> int:
         return exc.exit_code
     except KeyboardInterrupt:
         return 130
+
+
+def entry() -> None:
+    """The console script and ``python -m ewbd``: main(), then the exit without the interpreter's
+    teardown -- collecting numpy, scipy, pydantic and cantools takes ~0.1 s of every command --
+    once the other threads are done, the exit handlers (the log writer's close among them) have
+    run and the output is flushed."""
+    import atexit
+    import threading
+    code = main()
+    for t in threading.enumerate():  # what a normal exit waits for
+        if t is not threading.main_thread() and not t.daemon:
+            t.join()
+    atexit._run_exitfuncs()  # noqa: SLF001
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken pipe: nothing more to say
+            pass
+    os._exit(code)

@@ -100,6 +100,9 @@ class _StatusLine(threading.Thread):
         self.stream.write("\n")
 
 
+_WAKE = object()  # put after done is set: the printer ends at once instead of at its next 0.1 s timeout
+
+
 class _EventPrinter(threading.Thread):
     """The log line of every event (state changes, warnings, faults), off the loop thread.
 
@@ -129,7 +132,10 @@ class _EventPrinter(threading.Thread):
     def run(self) -> None:
         while True:
             try:
-                t, level, name, message = self.q.get(timeout=0.1)
+                item = self.q.get(timeout=0.1)
+                if item is _WAKE:
+                    raise queue.Empty  # stop now, not at the next timeout
+                t, level, name, message = item
             except queue.Empty:
                 if self._overruns and self._overruns[-1][0] - self._overrun_line_s >= self.overrun_interval_s:
                     self._flush_overruns(self._overruns[-1][0])
@@ -231,6 +237,9 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         check_log_path(opts.log_path, overwrite=opts.overwrite)
     warnings = list(config.plant.warnings())
     early = EarlySignals().install()  # a stop while the backend opens must still finalize the log
+    if opts.log_path is not None:  # the writer's interpreter and imports overlap the backend's opening
+        from ewbd.mcaplog._spawn import start_ahead
+        start_ahead()
     try:
         driver = open_backend(config, opts.backend, opts.channel, opts.fast)
     except BaseException:
@@ -374,6 +383,10 @@ def run_threaded(runner: LoopRunner, config, fast: bool, warnings: list[str], on
             viewer.done.set()
             viewer.join(1.0)
         printer.done.set()
+        try:
+            printer.q.put_nowait(_WAKE)
+        except queue.Full:  # lines still to print: it sees done once they are out
+            pass
         printer.join(1.0)
     if "error" in result:
         raise result["error"]

@@ -385,6 +385,11 @@ def main() -> None:
     cfg = pickle.loads(data)
     status = Connection(cfg["status_fd"], readable=False)
     writer_main(cfg, cfg["doorbell_fd"], status)
+    # the file is closed and the report sent: skip the interpreter's teardown (tens of ms of
+    # module and numpy clean-up the parent would wait for in close())
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 if __name__ == "__main__":
