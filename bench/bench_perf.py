@@ -15,7 +15,7 @@ Sections (each pair run one after the other, never at the same time; --pairs N, 
   defaults against ``--policy=other``).  Per pair: lateness p99 of each (ewbd's from its summary,
   cyclictest's from its 1 us histogram), the ratio, ewbd's overrun rate (overruns per executed
   tick) beside the share of cyclictest's samples beyond one period, ewbd's compute p99, and the
-  CPU the loop thread and the writer process used over the run (from /proc: utime+stime of the
+  CPU the loop thread and the writer process used over the run (from /proc: schedstat of the
   loop thread -- the one whose timer slack is 1 ns, which it sets itself -- and of the writer child, sampled 1 s in and just before the end, as a
   share of one core; the loop's includes its spin).  Load average beside each pair.
 * ``fast``: pairs of whole processes, wall time around the subprocess as a user sees it:
@@ -25,11 +25,11 @@ Sections (each pair run one after the other, never at the same time; --pairs N, 
   the first tick's log time (its deadline, on the wall clock), read back from the log.
 * ``report``: ``ewbd report LOG`` of a 30.5 s log (the fast mode's programme log) as a whole
   process; and the same with the log cut in half (the decoding fallback of a truncated file).
-* ``size``: MCAP bytes per second of a real-time 1 kHz run (from the ``rt`` FIFO pairs).
+* ``size``: MCAP bytes per second of the real-time runs (in the ``rt`` lines).
 
-With ``--before DIR`` (a checkout of the tree before, e.g. ``git worktree add DIR REV`` or
-``git archive REV | tar -x -C DIR``) each pair of ``fast``/``startup``/``report`` gets a third
-run, of DIR's ewbd on the same machine right after (PYTHONPATH=DIR, the same venv).
+With ``--before DIR`` (a checkout of the tree before, e.g. ``git archive REV | tar -x -C DIR``)
+every pair gets a third run, of DIR's ewbd on the same machine right after (PYTHONPATH=DIR,
+the same venv); in ``rt`` it is compared with the same cyclictest run.
 """
 from __future__ import annotations
 
@@ -51,7 +51,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_loop import run_cyclictest  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 def ewbd_cmd() -> list[str]:
@@ -70,11 +69,12 @@ def load() -> str:
 
 
 # ------------------------------------------------------------------ CPU of threads and children
-def _stat_cpu_s(path: str) -> float:
-    with open(path) as f:
-        st = f.read()
-    fields = st[st.rindex(")") + 2:].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime (fields 14, 15)
+def _stat_cpu_s(task_dir: str) -> float:
+    """CPU time of one task from the scheduler's own clock (schedstat: ns on the CPU).  Not utime +
+    stime: those are sampled at the timer tick, and a loop thread that wakes on the tick and runs
+    for 50 us right after it is almost never the one running when the tick samples."""
+    with open(f"{task_dir}/schedstat") as f:
+        return int(f.read().split()[0]) / 1e9
 
 
 def _comm(path: str) -> str:
@@ -89,27 +89,29 @@ def _cpu_snapshot(pid: int) -> dict[str, float]:
     """CPU seconds of the ewbd-loop thread, of the whole ewbd process, and of its child processes."""
     out = {"loop": 0.0, "process": 0.0, "writer": 0.0}
     try:
-        out["process"] = _stat_cpu_s(f"/proc/{pid}/stat")
         for tid in os.listdir(f"/proc/{pid}/task"):
+            cpu = _stat_cpu_s(f"/proc/{pid}/task/{tid}")
+            out["process"] += cpu
             # the loop thread is the one that set its timer slack to 1 ns (ewbd.loop.realtime), the others 50 us
             if _comm(f"/proc/{tid}/timerslack_ns") in ("0", "1"):  # 0: the kernel clears it for RT threads
-                out["loop"] = _stat_cpu_s(f"/proc/{pid}/task/{tid}/stat")
+                out["loop"] = cpu
         with open(f"/proc/{pid}/task/{pid}/children") as f:
             for child in f.read().split():
-                out["writer"] += _stat_cpu_s(f"/proc/{child}/stat")
+                for tid in os.listdir(f"/proc/{child}/task"):
+                    out["writer"] += _stat_cpu_s(f"/proc/{child}/task/{tid}")
     except (OSError, ValueError):
         pass
     return out
 
 
-def run_ewbd_rt(fifo: bool, rate_hz: float, seconds: float, tmp: Path) -> dict:
+def run_ewbd_rt(fifo: bool, rate_hz: float, seconds: float, tmp: Path, tree: Path | None = None) -> dict:
     log = tmp / "rt.mcap"
     cmd = ewbd_cmd() + ["run", "--profile", "programme", "--duration", repr(seconds), "--rate", repr(rate_hz),
                         "--log", str(log), "--overwrite", "--json"]
     if fifo:
         cmd += ["--set", "loop.realtime.sched_fifo_priority=80", "--set", "loop.realtime.mlockall=true"]
     snaps: list[tuple[float, dict]] = []
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp, env=env_for(tree))
 
     def sample() -> None:
         t0 = time.monotonic()
@@ -156,6 +158,14 @@ def section_rt(args, tmp: Path) -> dict:
                 share = ct["over_1_period"] / ct["cycles"]
                 pair = {"load": la, "cyclictest_p99_us": ct["p99_us"], "cyclictest_over_period": share,
                         "ratio": ew["p99_us"] / max(ct["p99_us"], 1.0), **{f"ewbd_{k}": v for k, v in ew.items()}}
+                if args.before:  # the tree before, right after, against the same cyclictest run
+                    bf = run_ewbd_rt(policy == "fifo", rate, args.seconds, tmp, Path(args.before).resolve())
+                    pair.update({"before_ratio": bf["p99_us"] / max(ct["p99_us"], 1.0),
+                                 **{f"before_{k}": v for k, v in bf.items()}})
+                    print(f"  rt {rate:g} Hz {policy:5s} pair {i + 1}: before: ewbd p99 {bf['p99_us']:7.1f} us  ratio "
+                          f"{pair['before_ratio']:.2f}  overruns {bf['overruns']} ({bf['overrun_rate'] * 100:.3f} %)  "
+                          f"compute p99 {bf['compute_p99_us']:.1f} us  CPU loop {_pct(bf['cpu_loop_pct'])} writer "
+                          f"{_pct(bf['cpu_writer_pct'])}  {bf['bytes_per_s'] / 1000:.1f} kB/s", flush=True)
                 pairs.append(pair)
                 print(f"  rt {rate:g} Hz {policy:5s} pair {i + 1}: load {la}  cyclictest p99 {ct['p99_us']:7.1f} us "
                       f"(>1 period {share * 100:.3f} %)  ewbd p99 {ew['p99_us']:7.1f} us  ratio {pair['ratio']:.2f}  "
@@ -292,6 +302,11 @@ def print_summary(res: dict) -> None:
               f"CPU loop {_pct(m.get('ewbd_cpu_loop_pct'))} (spin {m['ewbd_spin_pct']:.1f} %) writer "
               f"{_pct(m.get('ewbd_cpu_writer_pct'))}  "
               f"{m['ewbd_bytes_per_s'] / 1000:.1f} kB/s")
+        if "before_p99_us" in m:
+            print(f"  rt {key:12s} before: ewbd p99 {m['before_p99_us']:7.1f} us  ratio {m['before_ratio']:.2f}  overruns "
+                  f"{m['before_overrun_rate'] * 100:.3f} %  compute p99 {m['before_compute_p99_us']:.1f} us  CPU loop "
+                  f"{_pct(m.get('before_cpu_loop_pct'))} writer {_pct(m.get('before_cpu_writer_pct'))}  "
+                  f"{m['before_bytes_per_s'] / 1000:.1f} kB/s")
 
 
 if __name__ == "__main__":
