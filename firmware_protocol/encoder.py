@@ -7,8 +7,12 @@ the 733 rad/s no-load speed the shaft moves < 500 counts per ms (< 2500 per
 difference.
 
 Invariant: ``wrap_counts(unwrapper.update(raw)) == raw`` -- the unwrapped total
-is congruent to the raw value mod 2**16 (the first sample is taken as is, so
-the total starts in 0..65535).
+is congruent to the raw value mod 2**16. The first sample is read as a signed
+16-bit number (the total starts in -32768..32767): the driver counts from its
+power-on position, the brake's rest, and the bench PC starts while the wedge is
+near it, a count or two either side (one count below rest must read -1, not
+65535 = +100.5 rad, which would shift the travel window and the plausibility
+check by that much).
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ class EncoderUnwrapper:
         self._last = 0
 
     def reset(self) -> None:
-        """Forget the history; the next sample restarts the total at its raw value."""
+        """Forget the history; the next sample restarts the total at its signed value."""
         self._total = None
 
     @property
@@ -45,7 +49,7 @@ class EncoderUnwrapper:
         if not 0 <= raw < self._mod:
             raise ValueError(f"raw encoder count {raw} outside 0..{self._mod - 1}")
         if self._total is None:
-            self._total = raw
+            self._total = raw - self._mod if raw >= self._half else raw
         else:
             delta = (raw - self._last) % self._mod
             if delta >= self._half:

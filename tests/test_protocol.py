@@ -351,11 +351,22 @@ def test_counter_checker_full_cycle():
 # --------------------------------------------------------------- encoder
 def test_encoder_unwrap_forward_across_wrap():
     u = EncoderUnwrapper()
-    assert u.update(65000) == 65000
+    assert u.update(32000) == 32000
+    assert u.update(32767) == 32767
+    assert u.update(32768) == 32768   # past the signed range: unwrapped, not wrapped
     assert u.update(65535) == 65535
     assert u.update(0) == 65536
     assert u.update(464) == 66000
     assert wrap_counts(u.total) == 464
+
+
+def test_encoder_first_sample_is_signed():
+    """The driver counts from the brake's rest: a count below it at start is -1, not +100.5 rad."""
+    u = EncoderUnwrapper()
+    assert u.update(65535) == -1
+    assert u.update(0) == 0
+    u.reset()
+    assert u.update(32768) == -32768 and u.update(32767) == -32769
 
 
 def test_encoder_unwrap_backward_across_wrap():
@@ -380,6 +391,8 @@ def test_encoder_unwrap_random_walk_is_inverse_of_wrap():
         assert wrap_counts(got) == wrap_counts(total)
     u.reset()
     assert u.update(5) == 5
+    u.reset()
+    assert u.update(65000) == -536
     with pytest.raises(ValueError):
         u.update(65536)
 

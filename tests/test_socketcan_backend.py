@@ -265,8 +265,9 @@ def test_telemetry_decode_and_encoder_unwrap(link):
     fake, drv = link
     assert drv.read(time.monotonic()) is None and drv.sample_age_s(time.monotonic()) == math.inf
     raw = [65530, 65535, 4, 10, 65000, 100]   # forward over the wrap, then back over it
-    # 4 is +5 past 65535; 10 -> 65000 is -546 counts; 65000 -> 100 is +636
-    expect = [65530, 65535, 65540, 65546, 65000, 65636]
+    # the first sample is signed (6 counts below rest); 4 is +5 past 65535; 10 -> 65000 is
+    # -546 counts; 65000 -> 100 is +636
+    expect = [-6, -1, 4, 10, -536, 100]
     cpr = drv.config.sensors.encoder_counts_per_rev
     for r, e in zip(raw, expect):
         fake.telemetry(counts=r, current=-1.2345, force=1234.5, state=1, enabled=1)
