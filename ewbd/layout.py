@@ -63,9 +63,9 @@ def _item(content, proportion: float = 1.0) -> fl.SplitItem:
 
 def build_layout() -> fl.Layout:
     """The brake engineer's view of a run: force against setpoint, the voltage command with its
-    limits and the PID terms, current, encoder angle and motor speed (the model's true states
-    dashed), loop lateness and compute time, the loop state and the output as indicators, and
-    the events log."""
+    limits and the PID terms, current, encoder angle and motor speed from the encoder (the model's
+    true states dotted), loop lateness and compute time, the loop state, the output, the limit,
+    the driver's state and fault bits as indicators, and the events log."""
     from ewbd.config import load_config
     ctl = load_config()[0].controller  # the default limits (the axis of the voltage plot)
     T, C, L, P = (schemas.TELEMETRY.topic, schemas.CONTROL.topic, schemas.LOOP.topic, schemas.PLANT.topic)
@@ -90,7 +90,8 @@ def build_layout() -> fl.Layout:
         _series(P, "theta_m_rad", "true angle (model)", "#bcaaa4", style="dotted"),
     ], "rad")
     speed = _plot("Motor speed", [
-        _series(P, "omega_m_radps", "true speed (model)", "#5d4037"),
+        _series(T, "motor_speed_radps", "from the encoder", "#5d4037"),
+        _series(P, "omega_m_radps", "true speed (model)", "#bcaaa4", style="dotted"),
     ], "rad/s")
     timing = _plot("Loop timing", [
         _series(L, "lateness_us", "lateness", "#283593"),
@@ -107,6 +108,15 @@ def build_layout() -> fl.Layout:
                        [fl.IndicatorRule(raw_value="true", operator="=", color="#ef6c00", label="AT THE LIMIT"),
                         fl.IndicatorRule(raw_value="false", operator="=", color="#455a64", label="within limits")],
                        "NO DATA")
+    from firmware_protocol import DriverState  # the DBC's value table: the driver's own state
+    colors = {"DISARMED": "#9e9e9e", "ARMED": "#2e7d32", "FAULT": "#c62828"}
+    driver = _indicator("Driver state", _path(T, "driver_state"),
+                        [fl.IndicatorRule(raw_value=str(int(st)), operator="=", color=colors.get(st.name, "#616161"),
+                                          label=f"DRIVER {st.name}") for st in DriverState], "NO DATA")
+    faults = _indicator("Driver fault bits", _path(T, "fault_bits"),
+                        [fl.IndicatorRule(raw_value="0", operator="=", color="#2e7d32", label="no fault bits"),
+                         fl.IndicatorRule(raw_value="0", operator=">", color="#c62828", label="FAULT BITS SET")],
+                        "NO DATA")
     events = fl.LogPanel(title="Events", config=fl.LogConfig(topic_to_render=schemas.EVENTS_TOPIC, show_level=True,
                                                               show_name=True, show_time=True))
     plots = fl.SplitContainer(direction="column", items=[
@@ -116,6 +126,7 @@ def build_layout() -> fl.Layout:
     ])
     side = fl.SplitContainer(direction="column", items=[
         _item(fl.SplitContainer(direction="row", items=[_item(state), _item(output), _item(limit)]), 0.25),
+        _item(fl.SplitContainer(direction="row", items=[_item(driver), _item(faults)]), 0.25),
         _item(events, 1.5),
         _item(fl.RawMessagesPanel(title="Control message", config=fl.RawMessagesConfig(topic_path=C)), 1.0),
     ])

@@ -24,7 +24,8 @@ from ewbd.mcaplog.records import TICK_STRUCT
 
 REPO = Path(__file__).resolve().parents[1]
 TOPIC_FIELDS = {
-    "/ewb/telemetry": ["current_a", "encoder_counts", "encoder_angle_rad", "force_n", "telemetry_alive_counter"],
+    "/ewb/telemetry": ["current_a", "encoder_counts", "encoder_angle_rad", "force_n", "telemetry_alive_counter",
+                       "driver_state", "fault_bits", "motor_speed_radps"],
     "/ewb/control": ["setpoint_n", "error_n", "voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated",
                      "command_alive_counter", "loop_state", "output_enabled", "mu_estimate"],
     "/ewb/loop": ["tick", "lateness_us", "compute_us", "overruns"],
@@ -40,7 +41,8 @@ def make_tick(i: int, t0: int = T0) -> tuple:
         i, lt, lt - 7_000 - i % 13,
         1.5 + s, 100_000 + 3 * i - 2**33 * (i % 2), 0.001 * i, 1000.0 * s, 1200.0, 1200.0 - 1000.0 * s,
         12.0 * s, 1.0 / 3.0, -2.5e-7 * i, 1e300 * s,
-        i % 5 == 0, 12.25 + (i % 7), 33.0, i // 100, i % 16, (i + 3) % 16, i % 3, i % 4 != 0, 0.35 + 1e-4 * s,
+        i % 5 == 0, 12.25 + (i % 7), 33.0, i // 100, i % 16, (i + 3) % 16, i % 3, (37 * i) % 512, 50.0 * s,
+        i % 3, i % 4 != 0, 0.35 + 1e-4 * s,
         1e-4 * s, -2e-3, 0.5 + i, 10.0, 1.2 - s, 0.0 if i % 11 == 0 else -1e-310,
     )
 
@@ -58,7 +60,7 @@ def logger(path, **kw) -> McapLogger:
 
 def test_tick_fields_and_struct():
     assert TICK_FIELDS[:3] == ("tick", "log_time_ns", "sample_time_ns")
-    assert len(TICK_FIELDS) == 28 and TICK_FIELDS[-1] == "clamp_force_n"
+    assert len(TICK_FIELDS) == 31 and TICK_FIELDS[-1] == "clamp_force_n"
     t = make_tick(3)
     assert TICK_STRUCT.unpack(TICK_STRUCT.pack(*t)) == t
 

@@ -174,7 +174,8 @@ def test_cdr_layout_is_the_ros2_one():
     from ewbd.mcaplog.cdr import fixed_dtype
     from ewbd.mcaplog.schemas import LOOP, TELEMETRY, topic_schema
     tel = fixed_dtype(topic_schema(TELEMETRY))
-    assert [tel.fields[f][1] for f in TELEMETRY.fields] == [4, 12, 20, 28, 36] and tel.itemsize == 37
+    # ... int8 alive counter at body 32, uint8 driver_state 33, uint16 fault_bits at 34, float64 speed at 40
+    assert [tel.fields[f][1] for f in TELEMETRY.fields] == [4, 12, 20, 28, 36, 37, 38, 44] and tel.itemsize == 52
     loop = fixed_dtype(topic_schema(LOOP))
     # tick at body 0, the two float32 at 8 and 12, overruns at 16 (already aligned to 8)
     assert [loop.fields[f][1] for f in LOOP.fields] == [4, 12, 16, 20] and loop.itemsize == 28

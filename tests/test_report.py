@@ -12,6 +12,7 @@ import pytest
 
 from ewbd.errors import EwbdError
 from ewbd.mcaplog import McapLogger, TICK_FIELDS
+from ewbd.mcaplog.records import INT_FIELDS
 from ewbd.mcaplog.reader import read_log
 from ewbd.report import _encoder_speed, _state_marks, load, report, report_steps, signals
 
@@ -28,7 +29,7 @@ def _run(args, cwd=None):
 def _tick(i: int, setpoint_n: float, force_n: float, state: str, *, lateness_us: float = 5.0) -> tuple:
     lt = T0 + i * PERIOD_NS
     armed = state == "armed"
-    row = dict.fromkeys(TICK_FIELDS, 0.0)
+    row = {f: 0 if f in INT_FIELDS else 0.0 for f in TICK_FIELDS}
     row.update(tick=i, log_time_ns=lt, sample_time_ns=lt, encoder_counts=i, telemetry_alive_counter=i % 16,
                command_alive_counter=i % 16, loop_state=STATE[state], output_enabled=armed, saturated=False,
                setpoint_n=setpoint_n, force_n=force_n, error_n=setpoint_n - force_n, lateness_us=lateness_us,

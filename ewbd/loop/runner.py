@@ -160,6 +160,9 @@ class LoopRunner:
         self.tick_count = 0  # read by watchdog monitors: progress of the loop
         # a bus backend's raw frames, for a sink that logs them (a sink without log_frames: none)
         self._take_frames = getattr(self.driver, "take_frames", None) if hasattr(sink, "log_frames") else None
+        self._enc_t: float | None = None  # the encoder's last distinct sample (time, angle) and speed
+        self._enc_a = 0.0
+        self._enc_w = NAN
         self.overruns = 0    # read by status reporters
         self.start_s = 0.0
         self.wall0_s = time.perf_counter()
@@ -322,6 +325,7 @@ class LoopRunner:
                             pid.p_term_v if armed else 0.0, pid.i_term_v if armed else 0.0,
                             pid.d_term_v if armed else 0.0, pid.saturated and armed, late_us, compute_us,
                             overruns) + self.driver.alive_counters()
+                           + (int(s.driver_state), s.fault_bits, self._encoder_speed(s))
                            + (_STATE_CODE[self.safety.state], armed,
                               NAN if self.scheduling is None else self.scheduling.mu_estimate)
                            + (tuple(x) if x is not None else _NO_PLANT))
@@ -329,6 +333,16 @@ class LoopRunner:
             frames = self._take_frames()
             if frames:
                 self.sink.log_frames(frames)
+
+    def _encoder_speed(self, s) -> float:
+        """Motor speed from the encoder, on every backend (the rig has no other): the angle's change
+        over the samples' own times; a repeated sample keeps the speed before it, NaN until a second."""
+        t = s.time_s
+        if self._enc_t is None or t > self._enc_t:
+            if self._enc_t is not None:
+                self._enc_w = (s.encoder_angle_rad - self._enc_a) / (t - self._enc_t)
+            self._enc_t, self._enc_a = t, s.encoder_angle_rad
+        return self._enc_w
 
     def _record_final(self, k: int) -> None:
         """The safe-state command as the log's last /ewb/control message: the log shows how it ended."""

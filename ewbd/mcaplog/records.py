@@ -31,6 +31,9 @@ TICK_FIELDS: tuple[str, ...] = (
     "overruns",
     "telemetry_alive_counter",
     "command_alive_counter",
+    "driver_state",
+    "fault_bits",
+    "motor_speed_radps",
     "loop_state",
     "output_enabled",
     "mu_estimate",
@@ -43,7 +46,8 @@ TICK_FIELDS: tuple[str, ...] = (
 )
 
 INT_FIELDS = frozenset({"tick", "log_time_ns", "sample_time_ns", "encoder_counts", "overruns",
-                        "telemetry_alive_counter", "command_alive_counter", "loop_state"})
+                        "telemetry_alive_counter", "command_alive_counter", "loop_state", "driver_state",
+                        "fault_bits"})
 BOOL_FIELDS = frozenset({"saturated", "output_enabled"})
 FLOAT_FIELDS = tuple(f for f in TICK_FIELDS if f not in INT_FIELDS and f not in BOOL_FIELDS)
 

@@ -53,6 +53,9 @@ FIELD_TYPES: dict[str, str] = {
     "loop_state": "uint8",
     "output_enabled": "bool",
     "mu_estimate": "float64",
+    "driver_state": "uint8",
+    "fault_bits": "uint16",
+    "motor_speed_radps": "float64",
     "tick": "int64",
     "lateness_us": "float32",
     "compute_us": "float32",
@@ -86,6 +89,9 @@ _UNITS = {
     "loop_state": "loop state: 0 disarmed, 1 armed, 2 fault",
     "output_enabled": "driver output enabled by this command (false: the safe state)",
     "mu_estimate": "pad friction estimate (gain scheduling; NaN: none)",
+    "driver_state": "the driver's own state (DBC value table DriverState: 0 disarmed, 1 armed, 2 fault)",
+    "fault_bits": "the driver's latched fault bits (DRV_Status; 0: none)",
+    "motor_speed_radps": "motor speed from the encoder: angle change over the samples' own times [rad/s]",
     "x_w_m": "true wedge position [m] (model backend)",
     "v_w_mps": "true wedge velocity [m/s] (model backend)",
     "theta_m_rad": "true motor angle [rad] (model backend)",
@@ -109,7 +115,8 @@ class TopicSpec:
 
 TELEMETRY = TopicSpec(
     "/ewb/telemetry", "ewb_msgs/msg/Telemetry",
-    ("current_a", "encoder_counts", "encoder_angle_rad", "force_n", "telemetry_alive_counter")
+    ("current_a", "encoder_counts", "encoder_angle_rad", "force_n", "telemetry_alive_counter", "driver_state",
+     "fault_bits", "motor_speed_radps")
 )
 CONTROL = TopicSpec(
     "/ewb/control",
