@@ -186,7 +186,8 @@ def run_time_changes(log) -> list[Change]:
             except ValueError:
                 continue
             if isinstance(params, dict):
-                out.append(Change(e.log_time_ns, "controller", params, "controller parameters at the start of this file"))
+                out.append(Change(e.log_time_ns, "controller", params,
+                                  "the controller's parameters (a rotated file's start, or the set the loop armed with)"))
         elif e.name == "state" and e.message.startswith("armed"):
             out.append(Change(e.log_time_ns, "arm", {}, e.message))
         elif (e.name == "state" and e.message.startswith("disarmed")) or e.name == "fault":

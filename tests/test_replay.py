@@ -198,3 +198,17 @@ def test_a_truncated_log_replays_up_to_its_last_chunk(model_log, tmp_path):
     cut.write_bytes(data[: len(data) * 2 // 3])
     s = replay_json(cut)
     assert s["truncated"] and s["samples"] > 0 and s["max_abs_diff_v"] == 0.0
+
+
+def test_gain_scheduled_run_replays_bit_for_bit(tmp_path):
+    """Gain scheduling over a mu ramp: the set the loop arms with (its "controller" event) and every
+    scheduled switch (a "gains" event with the values) are applied as the loop applied them."""
+    from tests.test_scheduling import SCHEDULE, _ramp_profile
+    prof = _ramp_profile(tmp_path / "steps.yaml")
+    log = tmp_path / "sched.mcap"
+    ewbd("run", "--fast", "--profile", str(prof), "--config", str(SCHEDULE), "--log", str(log), "--json",
+         "--set", "plant.mu_table=[[0, 0.35], [18, 0.45]]")
+    s = replay_json(log)
+    kinds = [c["change"].split(":")[0] for c in s["run_time_changes"]]
+    assert any(k.startswith("scheduled set") for k in kinds) and s["unreplayable_changes"] == []
+    assert s["samples_armed"] > 15_000 and s["max_abs_diff_v"] == 0.0 and s["bit_exact"], s

@@ -6,6 +6,7 @@ it wait, except in --fast where the logger may, so that nothing is dropped.
 """
 from __future__ import annotations
 
+import json
 import math
 import queue
 from collections import deque
@@ -202,6 +203,8 @@ class LoopRunner:
             params = self.scheduling.reset()
             if params is not None:
                 self.pid.retune(params)  # the gain set to start with
+                # exactly (json: repr floats), for `ewbd replay`: the parameters the arm starts from
+                self.event(t_s, INFO, "controller", json.dumps(params.model_dump()))
         self.pid.reset()  # from rest: the previous error is zero
         self.driver.enable()
         self.safety.arm()
@@ -287,8 +290,10 @@ class LoopRunner:
         if switch is not None:
             j, params = switch
             self.retune_bumpless(params)
+            # the values exactly (repr), as `ewbctl gains` logs them: `ewbd replay` applies them
             self.event(now_s, INFO, "gains", f"scheduled set {j} (mu {sch.scheduler.mus[j]:g}) at mu estimate "
-                                             f"{sch.mu_estimate:.4f}")
+                                             f"{sch.mu_estimate:.4f}: "
+                       + ", ".join(f"controller.{k} = {v!r}" for k, v in params.model_dump().items()))
         return None
 
     def retune_bumpless(self, params) -> None:
