@@ -192,7 +192,16 @@ def cmd_serve(args) -> int:
           f"{result['ticks']} ticks, last log {result['log']}"
           + (f"; live view {result['live'].get('url')}: {result['live'].get('ticks_published', 0)} ticks published, "
              f"{result['live']['dropped']} batches dropped" if result.get("live") else ""), file=sys.stderr)
-    return 0 if result["final_state"] != "fault" and not result["writer_error"] else 1
+    return _serve_exit_status(result)
+
+
+def _serve_exit_status(result: dict) -> int:
+    """Stopped by a signal: 0, whatever state it was in (a latched fault is in the log; `systemctl
+    stop` must not leave the unit failed). Ended by itself: 3, the backend or the log writer was
+    lost (README: exit statuses; the unit's Restart=on-abnormal does not restart it)."""
+    if result["stopped_by"]:
+        return 0
+    return 3
 
 
 def cmd_protocol(args) -> int:

@@ -270,8 +270,8 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         finally:
             notify.stop()
     finally:
-        early.restore()
         stats = safe_close(driver, sink)
+        early.restore()  # only now: a stop signal until here must not kill a log being closed
         live = view.stop() if view is not None else None
     # the run's own speed: from the loop's start until the last tick is in the file
     rep.wall_s = time.perf_counter() - runner.wall0_s

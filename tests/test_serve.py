@@ -250,3 +250,29 @@ def test_log_rotation_keeps_within_the_retention(tmp_path):
     finally:
         rc, err = _stop(proc, listener)
     assert rc == 0, err
+
+
+def test_a_restart_says_why_the_previous_instance_ended(tmp_path):
+    """The unit's ExecStopPost= leaves "$SERVICE_RESULT $EXIT_CODE $EXIT_STATUS" in
+    $STATE_DIRECTORY/last-exit: the next instance logs it (journal and MCAP) and removes it.
+    A stop by signal while a fault is latched still exits 0 (`systemctl stop` must not fail)."""
+    state = tmp_path / "state"
+    state.mkdir()
+    (state / "last-exit").write_text("watchdog killed ABRT\n")
+    proc, listener, sock = _start(tmp_path, extra_cfg="safety:\n  max_force_n: 2000.0\n",
+                                  env_extra={"STATE_DIRECTORY": str(state)})
+    try:
+        assert arm(sock)["ok"]
+        assert call(sock, cmd="setpoint", value=3000.0)["ok"]  # beyond safety.max_force_n: a fault
+        deadline = time.monotonic() + 10
+        while call(sock, cmd="status")["state"] != "fault" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert call(sock, cmd="status")["state"] == "fault"
+        log = call(sock, cmd="status")["log_file"]
+    finally:
+        rc, err = _stop(proc, listener)
+    assert rc == 0, err
+    assert not (state / "last-exit").exists()
+    assert "restarted after: watchdog (killed ABRT)" in err
+    assert any(e.name == "service" and e.message == "restarted after: watchdog (killed ABRT)"
+               for e in read_log(log).events)

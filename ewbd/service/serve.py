@@ -256,6 +256,30 @@ class Service:
             return {"ok": True, **{f"controller.{k}": v for k, v in changes.items()}}
         return {"ok": False, "error": f"unknown command {name}"}
 
+    def _report_previous_exit(self) -> None:
+        """Why the previous instance ended, into the log and the journal at the first tick: the
+        unit's ExecStopPost= leaves "$SERVICE_RESULT $EXIT_CODE $EXIT_STATUS" in
+        $STATE_DIRECTORY/last-exit (systemd gives ExecStart= no restart count or previous result)."""
+        state_dir = (os.environ.get("STATE_DIRECTORY") or "").split(":")[0]
+        if not state_dir:
+            return
+        path = Path(state_dir) / "last-exit"
+        try:
+            words = path.read_text().split()
+            path.unlink()
+        except OSError:
+            return
+        if not words:
+            return
+        result, rest = words[0], " ".join(words[1:])
+        level, text = (INFO, f"previous run ended: {result} ({rest})") if result == "success" else \
+            (WARNING, f"restarted after: {result} ({rest})")
+
+        def log(runner, now_s):
+            runner.event(now_s, level, "service", text)
+            return {"ok": True}
+        self.requests.put_nowait((log, lambda _r: None))
+
     # ------------------------------------------------------------------ supervisor
     def _describe(self) -> str:
         return f"{self.source.describe()}; log {self.sink.path.name if self.sink.path else '-'}"
@@ -299,6 +323,7 @@ class Service:
             lg, path = self._open_logger()
             self.sink.current, self.sink.path = lg, path
             self._log_opened_s = time.monotonic()
+            self._report_previous_exit()
             supervisor.start()
             notify.start()
             # a busy server thread must not keep the loop off the GIL for the default 5 ms
@@ -306,13 +331,14 @@ class Service:
             rep = run_threaded(self.runner, self.config, False, [],
                                on_signal=lambda s: self.notifier.stopping("stopping: safe state"), early=early)
         finally:
-            early.restore()
             notify.stop()
             self._done.set()
             if server is not None:
                 server.stop()
             stats = safe_close(self.driver, self.sink)
             live = self.view.stop() if self.view is not None else None
-        return {"stopped_by": rep.stopped_by, "final_state": rep.final_state, "ticks": rep.ticks,
+            early.restore()  # only now: a stop signal until here must not kill a log being closed
+        return {"stopped_by": rep.stopped_by, "final_state": rep.final_state, "fault_kind": self.runner.safety.fault_kind,
+                "ticks": rep.ticks,
                 "rotations": self.rotations, "log": str(self.sink.path), "writer_error": getattr(stats, "writer_error", None),
                 "live": None if live is None else {**live, "dropped": self.live_dropped + getattr(stats, "live_dropped", 0)}}
