@@ -164,7 +164,8 @@ def cmd_report(args) -> int:
         from ewbd.compare import cmd_compare
         return cmd_compare(args)
     args.log = args.logs[0]
-    from ewbd.report import check_plot_path, format_report, load, plot, report, report_steps
+    from ewbd.plotting import check_plot_path
+    from ewbd.report import format_report, load, plot, report, report_steps
     if args.plot:
         check_plot_path(args.plot)  # before reading: a bad --plot costs nothing and writes nothing
     log = load(args.log)

@@ -108,7 +108,7 @@ def plot(path_a: str, path_b: str, path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ewbd.errors import LogPathError
+    from ewbd.plotting import save_figure
     from ewbd.metrics import find_steps
     fig, ax = plt.subplots(4, 1, sharex=True, figsize=(10, 9), constrained_layout=True)
     for tag, p, colour in (("A", path_a, "tab:blue"), ("B", path_b, "tab:orange")):
@@ -130,12 +130,7 @@ def plot(path_a: str, path_b: str, path: str | Path) -> None:
     for a_ in ax:
         a_.grid(True, alpha=0.3)
     fig.suptitle(f"ewbd: {Path(path_a).name} (A) vs {Path(path_b).name} (B)")
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise LogPathError(f"plot file {path}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)
 
 
 def cmd_compare(args) -> int:
@@ -143,7 +138,7 @@ def cmd_compare(args) -> int:
     import json
 
     from ewbd.errors import LogPathError
-    from ewbd.report import check_plot_path
+    from ewbd.plotting import check_plot_path
     if len(args.logs) != 2:
         raise LogPathError(f"report: one log, or two to compare (A B); got {len(args.logs)}")
     if args.plot:

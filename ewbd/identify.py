@@ -51,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ewbd.plotting import save_figure
 from ewbd.errors import EwbdError, LogPathError
 
 FIT_FRACTION = 0.7
@@ -593,8 +594,7 @@ def plot(res: dict, path: str) -> None:
     ax[1].legend(loc="upper right")
     ax[0].set_title(f"ewbd identify: fit | validation (VAF {res['vaf_pct'] or float('nan'):.1f} %)")
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 def identify_log(path: str, model: str = "motor", config_plant=None) -> dict:
@@ -605,7 +605,7 @@ def identify_log(path: str, model: str = "motor", config_plant=None) -> dict:
 
 
 def cmd_identify(args) -> int:
-    from ewbd.report import check_plot_path
+    from ewbd.plotting import check_plot_path
     if args.plot:
         check_plot_path(args.plot)
     if args.write:

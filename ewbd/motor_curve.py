@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from ewbd.plotting import save_figure
 from ewbd.errors import ConfigError
 
 RAD_S_PER_RPM = 2 * math.pi / 60
@@ -182,13 +183,12 @@ def plot(c: dict, path: str) -> None:
         ax.grid(alpha=0.3)
         ax.set_title(f"at the {where} ({c['voltage_v']:g} V)")
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 def cmd_motor_curve(args) -> int:
     from ewbd.config import load_config
-    from ewbd.report import check_plot_path
+    from ewbd.plotting import check_plot_path
     if args.plot:
         check_plot_path(args.plot)
     config, _ = load_config(args.config, list(args.overrides))

@@ -36,6 +36,7 @@ from ewbd.config import EwbdConfig, build_config, default_config_text, parse_yam
 from ewbd.config import _apply_set, _merge  # the loader's own merge and --set: one config schema
 from ewbd.controller import PID, ControllerParams
 from ewbd.drivers.base import DriverState, MotorDriver, TelemetrySample
+from ewbd.plotting import save_figure
 from ewbd.errors import ConfigError
 from ewbd.loop.cycle import ControlCycle
 from ewbd.report import LogReadError, load
@@ -370,7 +371,6 @@ def plot(res: ReplayResult, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ewbd.errors import LogPathError
     t = res.ticks
     ts = (t.log_time_ns - t.log_time_ns[0]) / 1e9
     fig, ax = plt.subplots(3, 1, sharex=True, figsize=(10, 7.5), constrained_layout=True)
@@ -392,16 +392,11 @@ def plot(res: ReplayResult, path: str) -> None:
         for a in ax:
             a.axvline(ts[k], color="grey", lw=0.8, ls=":")
     fig.suptitle(f"ewbd replay: {Path(res.log).name}" + (f" with {', '.join(res.overrides)}" if res.overrides else ""))
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise LogPathError(f"plot file {path}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)
 
 
 def cmd_replay(args) -> int:
-    from ewbd.report import check_plot_path
+    from ewbd.plotting import check_plot_path
     if args.plot:
         check_plot_path(args.plot)  # before reading: a bad --plot costs nothing and writes nothing
     res = replay(args.log, args.config, args.overrides)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ewbd.plotting import check_plot_path, save_figure
 from ewbd.errors import EwbdError, LogPathError
 from ewbd.events import level_name
 from ewbd.mcaplog.records import LOOP_STATE_CODES
@@ -205,27 +206,6 @@ def format_report(rep: dict, steps: list[ReportStep]) -> str:
     return "\n".join(lines)
 
 
-def plot_formats() -> list[str]:
-    """The file extensions --plot can write (matplotlib's)."""
-    from matplotlib.backend_bases import FigureCanvasBase
-    return sorted(FigureCanvasBase.get_supported_filetypes())
-
-
-def check_plot_path(path: str | Path) -> None:
-    """Refuse a --plot path before anything is read or written: extension, directory."""
-    p = Path(path)
-    ext = p.suffix.lower().lstrip(".")
-    formats = plot_formats()
-    if ext not in formats:
-        raise LogPathError(f"plot file {path}: unknown extension '{p.suffix or '(none)'}' "
-                           f"(allowed: {', '.join('.' + f for f in formats)})")
-    parent = p.parent if str(p.parent) else Path(".")
-    if p.is_dir():
-        raise LogPathError(f"plot file {path}: is a directory")
-    if not parent.is_dir():
-        raise LogPathError(f"plot file {path}: directory {parent} does not exist")
-
-
 def _state_marks(log, s: dict) -> list[tuple[float, str, str]]:
     """(t_s, label, colour) of every arm, disarm and fault."""
     marks = []
@@ -274,9 +254,4 @@ def plot(log, path: str | Path, title: str = "") -> None:
     meta = log.metadata.get("config", {})
     profile = meta.get("profile") or meta.get("mode", "")
     fig.suptitle(f"ewbd: {title}" + (f" ({meta.get('backend', '?')} backend, {profile})" if meta else ""))
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise LogPathError(f"plot file {path}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)

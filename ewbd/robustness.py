@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ewbd.plotting import save_figure
 from ewbd.config import EwbdConfig
 from ewbd.controller import PID, ControllerParams
 from sim_backend.model import continuous_model, zoh
@@ -315,7 +316,6 @@ def format_robustness(rep: dict) -> str:
 
 def plot_robustness(config: EwbdConfig, rep: dict, path: str) -> None:
     from ewbd.engine import simulate
-    from ewbd.errors import LogPathError
     from ewbd.profiles import STEP_DEFAULT_T_S, Profile
     import matplotlib
     matplotlib.use("Agg")
@@ -336,12 +336,7 @@ def plot_robustness(config: EwbdConfig, rep: dict, path: str) -> None:
     ax[0].legend(fontsize=8)
     for a in ax:
         a.grid(True, alpha=0.3)
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise LogPathError(f"plot file {path}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)
 
 
 def cmd_robustness(args) -> int:

@@ -52,6 +52,7 @@ import numpy as np
 
 from ewbd.config import EwbdConfig, TuningParams
 from ewbd.controller import PID, ControllerParams
+from ewbd.plotting import save_figure
 from ewbd.errors import ConfigError, TuningInfeasible
 
 PENALTY = 1.0e3
@@ -547,7 +548,6 @@ def infeasible_message(result: dict) -> str:
 
 def plot_result(config: EwbdConfig, result: dict, scenarios: list[Scenario], path: str) -> None:
     from ewbd.engine import simulate
-    from ewbd.errors import LogPathError
     from ewbd.robustness import scenario_config
     import matplotlib
     matplotlib.use("Agg")
@@ -569,12 +569,7 @@ def plot_result(config: EwbdConfig, result: dict, scenarios: list[Scenario], pat
     for a in ax:
         a.grid(True, alpha=0.3)
     fig.suptitle(f"ewbd tune: {result['structure']}, {result['objective']}")
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise LogPathError(f"plot file {path}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)
 
 
 def write_snippet(result: dict, path: str, force: bool) -> None:
