@@ -18,9 +18,8 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def _config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one dotted config key, e.g. plant.mu=0.4 (repeatable)")
+    from ewbd.config import add_config_arguments
+    add_config_arguments(p)
 
 
 def _load(args, extra: list[str] = ()):  # -> (EwbdConfig, dict)

@@ -311,6 +311,14 @@ def _check_unique_keys(node: yaml.Node, source: str, path: str = "", seen: set[i
             _check_unique_keys(item, source, f"{path}{i}.", seen)
 
 
+def add_config_arguments(parser, set_example: str = "plant.mu=0.4") -> None:
+    """``--config FILE`` and ``--set KEY=VALUE`` (repeatable): every command that loads this
+    schema takes them alike (``load_config(args.config, args.overrides)``)."""
+    parser.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help=f"override one dotted config key, e.g. {set_example} (repeatable)")
+
+
 def parse_yaml(text: str, source: str) -> Any:
     """The one YAML loader (configs, --set values, profile tables): floats like 1e-4, no duplicate keys."""
     loader = _Loader(text)

@@ -213,9 +213,9 @@ def cmd_motor_curve(args) -> int:
 
 
 def add_parser(sub) -> None:
+    from ewbd.config import add_config_arguments
     p = sub.add_parser("motor-curve", help="the motor's characteristic from the model, against a datasheet")
-    p.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add_config_arguments(p, "plant.motor_resistance_ohm=0.6")
     p.add_argument("--datasheet", metavar="FILE.yaml",
                    help=f"points read from the manufacturer's curve (shipped: ewbd/defaults/{DEFAULT_DATASHEET})")
     p.add_argument("--voltage", type=float, metavar="V", help="supply voltage (default: the datasheet's, else "

@@ -352,10 +352,9 @@ def cmd_robustness(args) -> int:
 
 
 def add_parser(subparsers) -> None:
+    from ewbd.config import add_config_arguments
     p = subparsers.add_parser("robustness", help="the configured controller across friction values and geometries")
-    p.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one dotted config key (repeatable)")
+    add_config_arguments(p)
     p.add_argument("--mu", type=float, nargs="*", metavar="X", help="friction values (default: tuning.robustness_mu)")
     p.add_argument("--geometry", nargs="+", choices=("optimized", "normal"), help="default: both")
     p.add_argument("--json", action="store_true")

@@ -609,10 +609,9 @@ def cmd_tune(args) -> int:
 def add_parsers(subparsers) -> None:
     """Register ``tune`` and ``robustness`` on the ``ewbd`` command line."""
     from ewbd import robustness
+    from ewbd.config import add_config_arguments
     p = subparsers.add_parser("tune", help="constrained controller tuning on the simulation engine (robust over mu)")
-    p.add_argument("--config", metavar="FILE", help="YAML config merged over the reference defaults")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one dotted config key, e.g. tuning.max_overshoot_pct=3 (repeatable)")
+    add_config_arguments(p, "tuning.max_overshoot_pct=3")
     p.add_argument("--mu", type=float, nargs="*", metavar="X", help="friction values (default: tuning.mu)")
     p.add_argument("--geometry", nargs="+", choices=("optimized", "normal"),
                    help="geometries in the set (default: tuning.geometries, else plant.geometry)")
