@@ -104,39 +104,39 @@ def request(path: str, req: dict, timeout_s: float = 5.0) -> dict:
         return c.call(req)
 
 
+def _read_yaml(path: str, what: str, check=None):
+    """A YAML file the client reads (the daemon never opens a client's path): its data, after
+    ``check(data)``; every problem one ClientError line."""
+    from ewbd.config import parse_yaml
+    from ewbd.errors import EwbdError
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ClientError(f"{what} file {path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    try:
+        data = parse_yaml(text, path)
+        if check is not None:
+            check(data)
+    except EwbdError as exc:
+        raise ClientError(str(exc)) from None
+    return data
+
+
 def profile_arg(spec: str) -> object:
     """A built-in spec as is; a YAML file read here and sent as {"points": ..., "name": ...}."""
     if spec == "programme" or spec.startswith("step:"):
         return spec
-    from ewbd.config import parse_yaml
-    from ewbd.errors import EwbdError
     from ewbd.profiles import table_from_data
-    try:
-        text = Path(spec).read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ClientError(f"profile file {spec}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
-    try:
-        data = parse_yaml(text, spec)
-        table_from_data(data, spec)  # the same check as the daemon's, with the file's name
-    except EwbdError as exc:
-        raise ClientError(str(exc)) from None
+    # the same check as the daemon's, with the file's name
+    data = _read_yaml(spec, "profile", lambda d: table_from_data(d, spec))
     points = data["points"] if isinstance(data, dict) else data
     return {"points": points, "name": Path(spec).name}
 
 
 def gains_arg(path: str) -> dict:
     """The ``controller:`` section of a YAML file (e.g. what ``ewbd tune --write`` wrote), read
-    and checked here (the daemon never opens a client's path); the daemon validates the values."""
-    from ewbd.config import parse_yaml
-    from ewbd.errors import EwbdError
-    try:
-        text = Path(path).read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ClientError(f"gains file {path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
-    try:
-        data = parse_yaml(text, path)
-    except EwbdError as exc:
-        raise ClientError(str(exc)) from None
+    and checked here; the daemon validates the values."""
+    data = _read_yaml(path, "gains")
     section = data.get("controller") if isinstance(data, dict) else None
     if not isinstance(section, dict) or not section:
         raise ClientError(f"gains file {path}: no controller: section (expected controller: {{kp: ..., ...}})")
