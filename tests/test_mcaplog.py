@@ -1,6 +1,7 @@
 """Tests of ewbd.mcaplog: MCAP round trip, drop accounting, failures, crash tolerance."""
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -164,10 +165,17 @@ def test_without_plant(tmp_path):
     assert set(d.topics) == set(TOPIC_FIELDS) - {"/ewb/plant"}
 
 
-def test_blocking_mode_drops_nothing_with_slow_writer(tmp_path):
+def faulty_logger(path, monkeypatch, faults: dict, **kw) -> McapLogger:
+    """A logger whose writer process has ``faults`` injected (tests/writer_faults.py)."""
+    from tests.writer_faults import ENV
+    monkeypatch.setenv(ENV, json.dumps(faults))
+    return logger(path, writer_module="tests.writer_faults", **kw)
+
+
+def test_blocking_mode_drops_nothing_with_slow_writer(tmp_path, monkeypatch):
     p = tmp_path / "b.mcap"
-    lg = logger(p, blocking=True, batch_ticks=50, max_queued_batches=2,
-                _test_hooks={"slow_s_per_batch": 0.01})
+    lg = faulty_logger(p, monkeypatch, {"slow_s_per_batch": 0.01}, blocking=True, batch_ticks=50,
+                       max_queued_batches=2)
     lg.start()
     n = 3000
     for i in range(n):
@@ -178,9 +186,9 @@ def test_blocking_mode_drops_nothing_with_slow_writer(tmp_path):
     assert len(read_log(p)["/ewb/loop"]) == n
 
 
-def test_nonblocking_mode_counts_drops(tmp_path):
+def test_nonblocking_mode_counts_drops(tmp_path, monkeypatch):
     p = tmp_path / "nb.mcap"
-    lg = logger(p, blocking=False, batch_ticks=50, max_queued_batches=3, _test_hooks={"stall_s": 1.0})
+    lg = faulty_logger(p, monkeypatch, {"stall_s": 1.0}, blocking=False, batch_ticks=50, max_queued_batches=3)
     lg.start()
     n = 2000
     t0 = time.perf_counter()
@@ -208,9 +216,9 @@ def test_unwritable_path_raises_before_start(tmp_path, kind):
     assert lg.dropped_ticks == 0
 
 
-def test_writer_failure_is_reported(tmp_path):
+def test_writer_failure_is_reported(tmp_path, monkeypatch):
     p = tmp_path / "full.mcap"
-    lg = logger(p, blocking=True, _test_hooks={"fail_after_bytes": 200_000})
+    lg = faulty_logger(p, monkeypatch, {"fail_after_bytes": 200_000}, blocking=True)
     lg.start()
     assert lg.writer_error is None
     deadline = time.monotonic() + 20

@@ -5,7 +5,6 @@ footer) when the doorbell pipe reaches EOF, i.e. when the parent closes it *or d
 """
 from __future__ import annotations
 
-import errno
 import mmap
 import os
 import select
@@ -78,23 +77,6 @@ class _KeptColumns:
             return None
         rows = np.frombuffer(b"".join(self.parts), dtype=TICK_DTYPE)
         return {"columns": {f: np.ascontiguousarray(rows[f]) for f in KEPT_FIELDS}, "events": self.events}
-
-
-class _FailingFile:
-    """Test hook: a file object whose writes raise ENOSPC after ``limit`` bytes."""
-
-    def __init__(self, f, limit: int):
-        self._f = f
-        self._left = limit
-
-    def write(self, b):
-        if len(b) > self._left:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        self._left -= len(b)
-        return self._f.write(b)
-
-    def __getattr__(self, name):
-        return getattr(self._f, name)
 
 
 class _FastIndex:
@@ -184,7 +166,6 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
     priority_note = lower_priority() if cfg.get("lower_priority") else None
     from mcap.writer import CompressionType, Writer
 
-    hooks = cfg.get("test_hooks") or {}
     ticks_logged = events_logged = ticks_discarded = events_discarded = 0
     frames_logged = frames_discarded = 0
     error: str | None = None
@@ -206,7 +187,7 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
 
     try:
         raw = open(cfg["path"], "wb", buffering=1 << 20)
-        f = _FailingFile(raw, hooks["fail_after_bytes"]) if "fail_after_bytes" in hooks else raw
+        f = raw
         w = Writer(f, chunk_size=cfg["chunk_size"], compression=CompressionType.ZSTD)
         w.start(profile="", library=LIBRARY)
         for name, data in cfg["metadata"].items():
@@ -251,10 +232,6 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
     dirty = False
     pending = 0
     eof = False
-    stall_s = float(hooks.get("stall_s", 0.0))
-    slow_s = float(hooks.get("slow_s_per_batch", 0.0))
-    if stall_s:
-        time.sleep(stall_s)
     while True:
         if not eof:
             timeout = max(0.0, next_flush - time.monotonic()) if dirty else flush_interval
@@ -268,8 +245,6 @@ def writer_main(cfg: dict[str, Any], doorbell_fd: int, status_conn) -> None:
         while pending:
             kind, payload = ring.pop()
             pending -= 1
-            if slow_s:
-                time.sleep(slow_s)
             if error is not None:
                 if kind == _ring.KIND_TICKS:
                     ticks_discarded += len(payload) // TICK_SIZE

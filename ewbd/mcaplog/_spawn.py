@@ -20,13 +20,16 @@ from pathlib import Path
 # SIGINT/SIGTERM are the parent's to handle (it finalizes the file): ignored from the first
 # line on, so that a Ctrl-C on the terminal during start-up cannot kill the writer
 _BOOT = ("import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
-         "signal.signal(signal.SIGTERM, signal.SIG_IGN); from ewbd.mcaplog._proc import main; main()")
+         "signal.signal(signal.SIGTERM, signal.SIG_IGN); from {module} import main; main()")
+#: the module whose main() the writer process runs (a test substitutes a wrapper of it)
+WRITER_MODULE = "ewbd.mcaplog._proc"
 
 
 class WriterProcess:
     """A started writer process waiting for its configuration, with its doorbell and status pipes."""
 
-    def __init__(self):
+    def __init__(self, module: str = WRITER_MODULE):
+        self.module = module
         db_r, db_w = os.pipe()
         st_r, st_w = os.pipe()
         os.set_inheritable(db_r, True)
@@ -35,7 +38,7 @@ class WriterProcess:
         root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         try:
-            self.proc = subprocess.Popen([sys.executable, "-P", "-c", _BOOT],  # -P: not the cwd first on sys.path
+            self.proc = subprocess.Popen([sys.executable, "-P", "-c", _BOOT.format(module=module)],  # -P: not the cwd first on sys.path
                                          stdin=subprocess.PIPE, pass_fds=(db_r, st_w), env=env, close_fds=True)
         except BaseException:
             for fd in (db_r, db_w, st_r, st_w):
@@ -77,15 +80,15 @@ def start_ahead() -> None:
         atexit.register(_discard_ahead)
 
 
-def take() -> WriterProcess:
-    """The writer started ahead, else a new one."""
+def take(module: str = WRITER_MODULE) -> WriterProcess:
+    """The writer started ahead (if it runs ``module``), else a new one."""
     global _ahead
     wp, _ahead = _ahead, None
-    if wp is not None and wp.proc.poll() is None:
+    if wp is not None and wp.proc.poll() is None and wp.module == module:
         return wp
     if wp is not None:
         wp.discard()
-    return WriterProcess()
+    return WriterProcess(module)
 
 
 def _discard_ahead() -> None:

@@ -74,7 +74,7 @@ class McapLogger:
         max_queued_batches: int = 64,
         flush_interval_s: float = 0.5,
         chunk_size: int = 1024 * 1024,
-        _test_hooks: dict | None = None,
+        writer_module: str = _spawn.WRITER_MODULE,
         keep_columns: bool = False,
         live_socket: str | None = None,
         with_bus: bool = False,
@@ -93,7 +93,7 @@ class McapLogger:
         self.n_slots = max_queued_batches
         self.flush_interval_s = flush_interval_s
         self.chunk_size = chunk_size
-        self._hooks = dict(_test_hooks or {})
+        self.writer_module = writer_module  # the writer process's entry (tests wrap it to inject faults)
         self._public_api_only = _public_api_only
         self.keep_columns = keep_columns  # the writer hands back what it wrote (`ewbd run`'s step table)
         self.live_socket = live_socket
@@ -168,7 +168,6 @@ class McapLogger:
             "with_plant": self.with_plant,
             "flush_interval_s": self.flush_interval_s,
             "chunk_size": self.chunk_size,
-            "test_hooks": self._hooks,
             "public_api_only": self._public_api_only,
             "keep_columns": self.keep_columns,
             "lower_priority": not self.blocking,  # blocking = --fast: nothing to protect, the loop waits
@@ -176,7 +175,7 @@ class McapLogger:
             "with_bus": self.with_bus,
         }
         try:
-            wp = _spawn.take()
+            wp = _spawn.take(self.writer_module)
         except BaseException:
             self._mv.release()
             self._mm.close()
