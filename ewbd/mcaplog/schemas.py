@@ -15,9 +15,9 @@ Why CDR and not protobuf (the other Foxglove-native binary encoding):
   without generated code (@foxglove/rosmsg2-serialization in Foxglove, ``mcap-ros2-support``
   or :mod:`ewbd.mcaplog.cdr` in Python); foxglove-sdk's WebSocket server carries any
   schema/message encoding pair, CDR included;
-* the size is the numbers themselves (no field names, no text), so full logging is about
-  0.2 kB per tick instead of the ~0.23 kB of zstd-compressed JSON, and the writer encodes
-  over 10x faster than JSON text.
+* the size is the numbers themselves (no field names, no text): full logging at 1 kHz is
+  ~186 B a tick after zstd instead of the ~237 B of JSON (bench/bench_perf.py), and a batch
+  encodes in ~0.3 us a tick instead of ~8 us for the JSON text.
 
 Field types: the physical values are ``float64`` (as the loop computes them: the step table
 of `ewbd run` and `ewbd report` agree to the bit); the loop's own timing diagnostics
