@@ -114,7 +114,7 @@ def frames_of(log, path: str) -> list:
     """The log's /ewb/can frames as python-can Messages, in timestamp order (stable)."""
     import can
 
-    from ewbd.report import LogReadError
+    from ewbd.tools.report import LogReadError
     td = log.topics.get(CAN_TOPIC)
     if td is None or len(td) == 0:
         backend = log.metadata.get("config", {}).get("backend", "?")
@@ -149,7 +149,7 @@ def cmd_can_export(args) -> int:
     import sys
 
     from ewbd.errors import LogPathError
-    from ewbd.report import load
+    from ewbd.tools.report import load
     fmt = args.format
     src = Path(args.log)
     out = Path(args.output) if args.output else src.with_suffix(FORMATS[fmt])

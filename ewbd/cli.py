@@ -41,7 +41,7 @@ def _checked_ticks(args, config, profile, *, in_memory: bool = False) -> int:
 
 
 def cmd_design(args) -> int:
-    from ewbd.design import format_sizing, sizing
+    from ewbd.tools.design import format_sizing, sizing
     extra = []
     if args.geometry:
         extra.append(f"plant.geometry={args.geometry}")
@@ -142,7 +142,7 @@ def cmd_run(args) -> int:
         _remove_empty(created)  # a run refused before its log was created leaves no directory either
     log_data = summary.pop("log_data", None)  # the ticks the writer wrote (None: too long a run to keep)
     if log is not None and summary.get("logger", {}).get("ticks_logged"):
-        from ewbd.report import checked, load, report_steps
+        from ewbd.tools.report import checked, load, report_steps
         steps = report_steps(checked(log_data, log) if log_data is not None else load(log))
         summary["steps"] = [s.as_dict() for s in steps]
     if args.json:
@@ -160,11 +160,11 @@ def cmd_run(args) -> int:
 
 def cmd_report(args) -> int:
     if len(args.logs) != 1:  # `ewbd report A B`: two runs side by side
-        from ewbd.compare import cmd_compare
+        from ewbd.tools.compare import cmd_compare
         return cmd_compare(args)
     args.log = args.logs[0]
-    from ewbd.plotting import check_plot_path
-    from ewbd.report import format_report, load, plot, report, report_steps
+    from ewbd.tools.plotting import check_plot_path
+    from ewbd.tools.report import format_report, load, plot, report, report_steps
     if args.plot:
         check_plot_path(args.plot)  # before reading: a bad --plot costs nothing and writes nothing
     log = load(args.log)
@@ -315,8 +315,8 @@ def add_firmware_sim_parser(subparsers) -> None:
 #: subcommands whose modules take long to import (scipy, python-control, pydantic: most of a
 #: second): their parsers are built only for their own command or for --help, so that `ewbd run`
 #: and `ewbd report` do not pay for them at start-up
-LAZY_COMMANDS = {"tune": "ewbd.tune", "robustness": "ewbd.tune", "identify": "ewbd.identify", "motor-curve": "ewbd.identify",
-                 "replay": "ewbd.replay", "can-export": "ewbd.canlog"}
+LAZY_COMMANDS = {"tune": "ewbd.tools.tune", "robustness": "ewbd.tools.tune", "identify": "ewbd.tools.identify", "motor-curve": "ewbd.tools.identify",
+                 "replay": "ewbd.tools.replay", "can-export": "ewbd.canlog"}
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:

@@ -18,7 +18,7 @@ import can
 import pytest
 
 from ewbd.canlog import CAN_TOPIC, frames_of
-from ewbd.report import load
+from ewbd.tools.report import load
 from tests.harness.fixtures import vcan_env  # noqa: F401  (fixture)
 from tests.test_vcan_e2e import RATE, TLM_TIMEOUT_S
 

@@ -115,7 +115,7 @@ def test_fitting_simulation_matches_python_control():
     delay as a shifted input through sample_system(zoh); a fractional one on a 10x finer grid."""
     import control
 
-    from ewbd import identify
+    from ewbd.tools import identify
     p = {"R": 0.55, "L": 0.025, "Ke": 0.017, "k": 300.0, "d": 0.3}
     A, B = identify._cont(p)
     sys_c = control.ss(A, B, np.eye(3), np.zeros((3, 1)))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ewbd.config import load_config
-from ewbd.motor_curve import (RAD_S_PER_RPM, curve, default_datasheet_path, load_datasheet, operating_point,
+from ewbd.tools.motor_curve import (RAD_S_PER_RPM, curve, default_datasheet_path, load_datasheet, operating_point,
                               stall_torque_motor_nm)
 from tests.test_identify import ewbd
 

@@ -14,7 +14,7 @@ from ewbd.errors import EwbdError
 from ewbd.mcaplog import McapLogger, TICK_FIELDS
 from ewbd.mcaplog.records import INT_FIELDS
 from ewbd.mcaplog.reader import read_log
-from ewbd.report import _encoder_speed, _state_marks, load, report, report_steps, signals
+from ewbd.tools.report import _encoder_speed, _state_marks, load, report, report_steps, signals
 
 EWBD = [sys.executable, "-m", "ewbd"]
 T0 = 1_700_000_000_000_000_000

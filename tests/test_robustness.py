@@ -1,4 +1,4 @@
-"""The sampled-loop analysis (ewbd/robustness.py) against python-control on independently built loops.
+"""The sampled-loop analysis (ewbd/tools/robustness.py) against python-control on independently built loops.
 
 The reference loop here is built from python-control alone: ``sample_system(ss(A, B, C, D), zoh)``
 for the plant and ``sample_system`` of Ki/s and Kd s/(Tf s + 1) (Tustin, as configured) plus Kp
@@ -21,7 +21,7 @@ from scipy.optimize import brentq, linear_sum_assignment
 
 from ewbd.config import load_config
 from ewbd.controller import PID
-from ewbd.robustness import SampledPlant, margins_from_response, stability_boundaries, scenario_config
+from ewbd.tools.robustness import SampledPlant, margins_from_response, stability_boundaries, scenario_config
 from sim_backend.model import continuous_model
 
 # python-control says when it falls back from its polynomial method to a frequency grid: expected here

@@ -186,7 +186,7 @@ def test_bad_input_is_one_line_and_exit_2(args, needle):
 def test_progress_bar_does_not_change_the_search(capsys):
     """With the bar on (a terminal), the result is the one without it (the bar's update() returns
     True when it redraws; that must never reach differential evolution as 'stop')."""
-    from ewbd.tune import scenarios_of, tune
+    from ewbd.tools.tune import scenarios_of, tune
     config, _ = load_config(overrides=["tuning.generations=6", "tuning.population=12", "tuning.local_evaluations=0",
                                        "tuning.structure=pid"])
     scenarios = scenarios_of(config, [0.35], None)
@@ -197,7 +197,7 @@ def test_progress_bar_does_not_change_the_search(capsys):
 
 
 def test_feasibility_rule_ranks_feasible_first_then_by_violation():
-    from ewbd.tune import METRICS, PENALTY, scalar, violations
+    from ewbd.tools.tune import METRICS, PENALTY, scalar, violations
     config, _ = load_config()
     tun = config.tuning
     good = dict(overshoot_pct=4.0, rise_time_s=0.15, settling_time_s=0.6, sse_pct=0.01, peak_voltage_v=12.0,

@@ -30,7 +30,7 @@ from .schemas import (
 )
 
 LIBRARY = "ewbd.mcaplog"
-#: the tick fields `ewbd run` hands back in memory for its step table (ewbd.report.signals reads these)
+#: the tick fields `ewbd run` hands back in memory for its step table (ewbd.tools.report.signals reads these)
 KEPT_FIELDS = ("log_time_ns", "sample_time_ns", "setpoint_n", "force_n", "voltage_cmd_v", "current_a", "saturated",
                "encoder_angle_rad", "loop_state", "output_enabled", "lateness_us", "omega_m_radps")
 KEEP_TICKS_MAX = 300_000  # 5 min at 1 kHz, ~60 MB of packed ticks; a longer run's step table is read from its file

@@ -36,10 +36,10 @@ from ewbd.config import EwbdConfig, build_config, default_config_text, parse_yam
 from ewbd.config import _apply_set, _merge  # the loader's own merge and --set: one config schema
 from ewbd.controller import PID, ControllerParams
 from ewbd.drivers.base import DriverState, MotorDriver, TelemetrySample
-from ewbd.plotting import save_figure
+from ewbd.tools.plotting import save_figure
 from ewbd.errors import ConfigError
 from ewbd.loop.cycle import ControlCycle
-from ewbd.report import LogReadError, load
+from ewbd.tools.report import LogReadError, load
 
 #: what replay reads from each topic (a log without one of them cannot be replayed)
 NEEDED = {
@@ -396,7 +396,7 @@ def plot(res: ReplayResult, path: str) -> None:
 
 
 def cmd_replay(args) -> int:
-    from ewbd.plotting import check_plot_path
+    from ewbd.tools.plotting import check_plot_path
     if args.plot:
         check_plot_path(args.plot)  # before reading: a bad --plot costs nothing and writes nothing
     res = replay(args.log, args.config, args.overrides)

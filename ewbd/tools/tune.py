@@ -3,7 +3,7 @@
 Every candidate controller is judged as the daemon would run it: ``ewbd.engine.simulate``
 (the daemon's own ControlCycle on the model backend, at the configured loop rate) on the
 full-demand step, the step metrics of ``ewbd.metrics``, and the margins and closed-loop
-poles of the sampled loop (``ewbd.robustness``: ZOH plant x the discrete controller the
+poles of the sampled loop (``ewbd.tools.robustness``: ZOH plant x the discrete controller the
 PID class computes). One scenario is one (geometry, mu); with several, the tuning is
 robust: objective and constraints are taken in the worst case over the set.
 
@@ -52,7 +52,7 @@ import numpy as np
 
 from ewbd.config import EwbdConfig, TuningParams
 from ewbd.controller import PID, ControllerParams
-from ewbd.plotting import save_figure
+from ewbd.tools.plotting import save_figure
 from ewbd.errors import ConfigError, TuningInfeasible
 
 PENALTY = 1.0e3
@@ -136,7 +136,7 @@ class Evaluator:
     """The scenarios' configs and sampled plants, built once (in each worker process)."""
 
     def __init__(self, config: EwbdConfig, scenarios: list[Scenario]):
-        from ewbd.robustness import SampledPlant, scenario_config
+        from ewbd.tools.robustness import SampledPlant, scenario_config
         self.config = config
         self.tuning = config.tuning
         self.profile = step_profile(config.tuning)
@@ -311,7 +311,7 @@ def scenarios_of(config: EwbdConfig, mus: list[float] | None, geometries: list[s
         raise ConfigError("tune: the friction set is empty (give at least one --mu, or tuning.mu)")
     geos = list(geometries or tun.geometries or [config.plant.geometry])
     from ewbd.errors import SelfLockingError
-    from ewbd.robustness import scenario_config
+    from ewbd.tools.robustness import scenario_config
     out = []
     for g in geos:
         for mu in mus:
@@ -548,7 +548,7 @@ def infeasible_message(result: dict) -> str:
 
 def plot_result(config: EwbdConfig, result: dict, scenarios: list[Scenario], path: str) -> None:
     from ewbd.engine import simulate
-    from ewbd.robustness import scenario_config
+    from ewbd.tools.robustness import scenario_config
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -608,7 +608,7 @@ def cmd_tune(args) -> int:
 
 def add_parsers(subparsers) -> None:
     """Register ``tune`` and ``robustness`` on the ``ewbd`` command line."""
-    from ewbd import robustness
+    from ewbd.tools import robustness
     from ewbd.config import add_config_arguments
     p = subparsers.add_parser("tune", help="constrained controller tuning on the simulation engine (robust over mu)")
     add_config_arguments(p, "tuning.max_overshoot_pct=3")

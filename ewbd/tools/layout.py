@@ -3,7 +3,7 @@
 only name a topic and field the writer logs (``_path`` refuses anything else), so the layout
 and the log cannot drift apart. Regenerate after a change of panels or topics:
 
-    .venv/bin/python -m ewbd.layout foxglove/ewbd-layout.json
+    .venv/bin/python -m ewbd.tools.layout foxglove/ewbd-layout.json
 
 (``tests/test_layout.py`` regenerates it and compares with the checked-in file, and checks
 every path against a daemon log read by the Foxglove-side reader, @mcap/core.)
@@ -21,7 +21,7 @@ import foxglove.layouts as fl
 
 from ewbd.mcaplog import schemas
 
-LAYOUT_FILE = Path(__file__).resolve().parents[1] / "foxglove" / "ewbd-layout.json"
+LAYOUT_FILE = Path(__file__).resolve().parents[2] / "foxglove" / "ewbd-layout.json"
 
 #: /ewb/control.loop_state codes (ewbd.mcaplog.records.LOOP_STATE_CODES) as indicator rules
 _LOOP_STATE_RULES = ((0, "#9e9e9e", "DISARMED"), (1, "#2e7d32", "ARMED"), (2, "#c62828", "FAULT"))

@@ -3,7 +3,7 @@
 Data: the applied voltage (``/ewb/control.voltage_cmd_v``, held over each period), the
 measured current and encoder angle (``/ewb/telemetry``), and for ``--model full`` the
 load-cell force, over the armed part of an ``ident-*`` experiment (ewbd/experiments.py),
-read with the project's one log reader (``ewbd.report.load``).
+read with the project's one log reader (``ewbd.tools.report.load``).
 
 Model (``--model motor``): the DC motor with the wedge off the disc,
 
@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ewbd.plotting import save_figure
+from ewbd.tools.plotting import save_figure
 from ewbd.errors import EwbdError, LogPathError
 
 FIT_FRACTION = 0.7
@@ -599,13 +599,13 @@ def plot(res: dict, path: str) -> None:
 
 def identify_log(path: str, model: str = "motor", config_plant=None) -> dict:
     """Read and identify; ``config_plant`` gives the known geometry for --model full (default: reference)."""
-    from ewbd.report import load
+    from ewbd.tools.report import load
     log = load(path)
     return fit(extract(log, path, model), model, geometry_of(config_plant or _reference_plant()))
 
 
 def cmd_identify(args) -> int:
-    from ewbd.plotting import check_plot_path
+    from ewbd.tools.plotting import check_plot_path
     if args.plot:
         check_plot_path(args.plot)
     if args.write:
@@ -646,5 +646,5 @@ def add_parsers(sub) -> None:
     p.add_argument("--write", metavar="FILE.yaml", help="a config snippet with the identified values")
     p.add_argument("--force", action="store_true", help="let --write overwrite an existing file")
     p.set_defaults(func=cmd_identify)
-    from ewbd import motor_curve
+    from ewbd.tools import motor_curve
     motor_curve.add_parser(sub)

@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ewbd.metrics import StepMetrics
-from ewbd.report import ReportStep, load, report, report_steps, signals
+from ewbd.tools.report import ReportStep, load, report, report_steps, signals
 
 #: metrics compared, (key, header, scale for the text table, format)
 COMPARED = (
@@ -108,7 +108,7 @@ def plot(path_a: str, path_b: str, path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ewbd.plotting import save_figure
+    from ewbd.tools.plotting import save_figure
     from ewbd.metrics import find_steps
     fig, ax = plt.subplots(4, 1, sharex=True, figsize=(10, 9), constrained_layout=True)
     for tag, p, colour in (("A", path_a, "tab:blue"), ("B", path_b, "tab:orange")):
@@ -138,7 +138,7 @@ def cmd_compare(args) -> int:
     import json
 
     from ewbd.errors import LogPathError
-    from ewbd.plotting import check_plot_path
+    from ewbd.tools.plotting import check_plot_path
     if len(args.logs) != 2:
         raise LogPathError(f"report: one log, or two to compare (A B); got {len(args.logs)}")
     if args.plot:

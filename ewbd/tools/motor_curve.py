@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from ewbd.plotting import save_figure
+from ewbd.tools.plotting import save_figure
 from ewbd.errors import ConfigError
 
 RAD_S_PER_RPM = 2 * math.pi / 60
@@ -188,7 +188,7 @@ def plot(c: dict, path: str) -> None:
 
 def cmd_motor_curve(args) -> int:
     from ewbd.config import load_config
-    from ewbd.plotting import check_plot_path
+    from ewbd.tools.plotting import check_plot_path
     if args.plot:
         check_plot_path(args.plot)
     config, _ = load_config(args.config, list(args.overrides))

@@ -38,7 +38,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ewbd.plotting import save_figure
+from ewbd.tools.plotting import save_figure
 from ewbd.config import EwbdConfig
 from ewbd.controller import PID, ControllerParams
 from sim_backend.model import continuous_model, zoh

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ewbd.plotting import check_plot_path, save_figure
+from ewbd.tools.plotting import check_plot_path, save_figure
 from ewbd.errors import EwbdError, LogPathError
 from ewbd.events import level_name
 from ewbd.mcaplog.records import LOOP_STATE_CODES
