@@ -149,7 +149,7 @@ def section_rt(args, tmp: Path) -> dict:
     res = {}
     for rate in args.rates:
         interval_us = int(round(1e6 / rate))
-        for policy in ("fifo", "other"):
+        for policy in args.policies:
             pairs = []
             for i in range(args.pairs):
                 la = load()
@@ -264,6 +264,7 @@ def main() -> int:
     ap.add_argument("--pairs", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=6.0, help="length of each real-time run")
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 2000.0])
+    ap.add_argument("--policies", nargs="+", choices=["fifo", "other"], default=["fifo", "other"])
     ap.add_argument("--only", nargs="+", choices=["rt", "fast", "startup", "report"],
                     default=["rt", "fast", "startup", "report"])
     ap.add_argument("--before", metavar="DIR", help="also run the tree in DIR (before), pair by pair")

@@ -59,7 +59,7 @@ def scripted(monkeypatch):
 
 def test_sleeps_to_the_margin_then_spins_to_the_deadline(scripted):
     st = scripted(latencies=[30e-6])
-    clock = MonotonicClock(spin_margin_s=100e-6)
+    clock = MonotonicClock(spin_margin_s=100e-6, spin_at_sched_other=True)
     t = st.t + 1e-3
     clock.sleep_until(t)
     [(asked, d)] = st.sleeps
@@ -70,7 +70,7 @@ def test_sleeps_to_the_margin_then_spins_to_the_deadline(scripted):
 
 def test_a_late_wake_up_or_a_past_deadline_does_not_spin(scripted):
     st = scripted(latencies=[250e-6])  # woken later than the margin: already past the deadline
-    clock = MonotonicClock(spin_margin_s=100e-6)
+    clock = MonotonicClock(spin_margin_s=100e-6, spin_at_sched_other=True)
     t = st.t + 1e-3
     clock.sleep_until(t)
     assert st.t >= t and clock.spin_s == 0.0
@@ -81,7 +81,7 @@ def test_a_late_wake_up_or_a_past_deadline_does_not_spin(scripted):
 
 def test_inside_the_margin_it_only_spins(scripted):
     st = scripted()
-    clock = MonotonicClock(spin_margin_s=100e-6)
+    clock = MonotonicClock(spin_margin_s=100e-6, spin_at_sched_other=True)
     t = st.t + 40e-6
     clock.sleep_until(t)
     assert st.sleeps == [] and st.t >= t and clock.spin_s == pytest.approx(40e-6, abs=1e-6)
@@ -89,12 +89,25 @@ def test_inside_the_margin_it_only_spins(scripted):
 
 def test_margin_zero_is_a_plain_sleep(scripted):
     st = scripted(latencies=[55e-6])
-    clock = MonotonicClock(spin_margin_s=0.0)
+    clock = MonotonicClock(spin_margin_s=0.0, spin_at_sched_other=True)
     t = st.t + 1e-3
     clock.sleep_until(t)
     assert len(st.sleeps) == 1 and st.t >= t + 55e-6 - 1e-9 and clock.spin_s == 0.0
     with pytest.raises(ValueError):
         MonotonicClock(spin_margin_s=-1e-6)
+
+
+def test_under_the_fair_scheduler_it_sleeps_without_spinning(scripted):
+    """At SCHED_OTHER (this test's thread) the default clock sleeps to the deadline itself: a spin
+    there is CPU time the fair scheduler holds against the loop at its next wake-up."""
+    import os
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    st = scripted(latencies=[30e-6])
+    clock = MonotonicClock()
+    t = st.t + 1e-3
+    clock.sleep_until(t)
+    [(asked, d)] = st.sleeps
+    assert asked + d == pytest.approx(t, abs=1e-12) and clock.spin_s == 0.0
 
 
 class _SlowReads(ModelDriver):
@@ -129,7 +142,7 @@ def test_loop_over_the_hybrid_wait_keeps_absolute_deadlines_and_skips_overruns(s
     driver = _SlowReads(config, st, {10: 3.5e-3})  # read 10 takes 3.5 periods: 3 deadlines missed
     driver.open()
     sink = _Rows()
-    clock = MonotonicClock(spin_margin_s=100e-6)
+    clock = MonotonicClock(spin_margin_s=100e-6, spin_at_sched_other=True)
     runner = LoopRunner(cycle=ControlCycle(driver, PID(config.controller, config.dt_s), step(1000.0).value),
                         safety=Safety(config, on_bus=False), clock=clock, rate_hz=1000.0, n_ticks=100, sink=sink,
                         epoch_offset_ns=0, auto_arm=True, with_plant=True, stop=threading.Event())

@@ -5,6 +5,8 @@ computes absolute deadlines and never sleeps a fixed period.
 """
 from __future__ import annotations
 
+import os
+import threading
 import time
 
 
@@ -14,27 +16,41 @@ import time
 #: early ends within a microsecond of the deadline.  The price is the spin: about
 #: (margin - typical wake-up latency) per tick of one core, ~5 % at 1 kHz for 100 us.
 SPIN_MARGIN_S = 100e-6
+_REALTIME_POLICIES = (os.SCHED_FIFO, os.SCHED_RR)
 
 
 class MonotonicClock:
     """Real time. ``sleep_until`` is a hybrid wait: sleep to ``spin_margin_s`` before the deadline,
-    then spin on the clock (0 = sleep only)."""
+    then spin on the clock -- in a real-time thread (SCHED_FIFO/RR) only, unless
+    ``spin_at_sched_other``.  Under the fair scheduler a spin is CPU time the scheduler charges
+    to the loop: on a busy CPU it then loses its place at wake-up (measured with two CPU hogs:
+    p99 lateness 0.45-3 ms spinning, 50-130 us sleeping), so there the loop just sleeps (with
+    the short fair slice and 1 ns timer slack of ewbd.loop.realtime)."""
 
     simulated = False
 
-    def __init__(self, spin_margin_s: float = SPIN_MARGIN_S):
+    def __init__(self, spin_margin_s: float = SPIN_MARGIN_S, spin_at_sched_other: bool = False):
         if not 0.0 <= spin_margin_s < 0.01:
             raise ValueError("spin_margin_s must be in [0, 10 ms)")
         self.spin_margin_s = spin_margin_s
+        self.spin_at_sched_other = spin_at_sched_other
         self.spin_s = 0.0  # time spent spinning, in all (the CPU the wait costs)
+        self._margin_for: tuple[int, float] | None = None  # (thread, margin): the policy asked once per thread
 
     def now(self) -> float:
         return time.monotonic()
 
+    def _margin(self) -> float:
+        tid = threading.get_ident()
+        if self._margin_for is None or self._margin_for[0] != tid:
+            realtime = os.sched_getscheduler(0) in _REALTIME_POLICIES
+            self._margin_for = (tid, self.spin_margin_s if realtime or self.spin_at_sched_other else 0.0)
+        return self._margin_for[1]
+
     def sleep_until(self, t_s: float) -> None:
         monotonic = time.monotonic
         now = monotonic()
-        delay = t_s - self.spin_margin_s - now
+        delay = t_s - self._margin() - now
         if delay > 0:
             time.sleep(delay)  # clock_nanosleep on CLOCK_MONOTONIC in CPython 3.11+
             now = monotonic()
