@@ -254,7 +254,7 @@ def test_log_rotation_keeps_within_the_retention(tmp_path):
 
 def test_a_restart_says_why_the_previous_instance_ended(tmp_path):
     """The unit's ExecStopPost= leaves "$SERVICE_RESULT $EXIT_CODE $EXIT_STATUS" in
-    $STATE_DIRECTORY/last-exit: the next instance logs it (journal and MCAP) and removes it.
+    $STATE_DIRECTORY/last-exit: the next instance logs it (journal and MCAP).
     A stop by signal while a fault is latched still exits 0 (`systemctl stop` must not fail)."""
     state = tmp_path / "state"
     state.mkdir()
@@ -272,7 +272,6 @@ def test_a_restart_says_why_the_previous_instance_ended(tmp_path):
     finally:
         rc, err = _stop(proc, listener)
     assert rc == 0, err
-    assert not (state / "last-exit").exists()
     assert "restarted after: watchdog (killed ABRT)" in err
     assert any(e.name == "service" and e.message == "restarted after: watchdog (killed ABRT)"
                for e in read_log(log).events)

@@ -263,10 +263,9 @@ class Service:
         state_dir = (os.environ.get("STATE_DIRECTORY") or "").split(":")[0]
         if not state_dir:
             return
-        path = Path(state_dir) / "last-exit"
+        path = Path(state_dir) / "last-exit"  # left in place: every stop rewrites it
         try:
             words = path.read_text().split()
-            path.unlink()
         except OSError:
             return
         if not words:

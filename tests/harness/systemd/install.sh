@@ -25,6 +25,7 @@ PY
 #    a .link file applies when the device appears: replay can0's "add" for the one that is there
 cp systemd/network/80-can0.* systemd/network/80-vcan0.* /etc/systemd/network/
 systemctl enable systemd-networkd 2>/dev/null; systemctl restart systemd-networkd
+udevadm control --reload  # udevd caches .link files: load the new one before the replay
 udevadm trigger --action=add --settle /sys/class/net/can0
 # 5. the units: the firmware simulator first (this PC has no driver board), then ewbd
 cp systemd/ewbd.service systemd/ewbd-firmware-sim.service /etc/systemd/system/
