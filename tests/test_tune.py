@@ -141,7 +141,8 @@ def test_checked_in_robust_tuning_meets_the_issue_targets(tmp_path):
     assert snippet == {"controller": result["gains"]}
 
 
-@pytest.mark.skipif(os.environ.get("EWBD_TUNE_FULL") != "1", reason="the full robust tuning (~2 min): EWBD_TUNE_FULL=1")
+@pytest.mark.skipif(os.environ.get("EWBD_TUNE_FULL") != "1" and os.environ.get("CI") != "true",
+                    reason="the full robust tuning (~1 min, run in CI): CI=true or EWBD_TUNE_FULL=1")
 def test_full_robust_tuning_reproduces_the_checked_in_result(tmp_path):
     r = _ewbd("tune", "--json", timeout=600)
     assert r.returncode == 0, r.stderr
