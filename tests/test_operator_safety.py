@@ -33,8 +33,8 @@ from ewbd.mcaplog.reader import read_log
 from ewbd.mcaplog.records import FIELD_INDEX, LOOP_STATE_CODES
 from ewbd.profiles import step
 from ewbd.safety import LoopState, Safety
-from firmware_protocol.codec import get_protocol
 from tests.faultrig import FaultRig
+from tests.test_daemon import _LateClock
 from tests.test_serve import NotifyListener, _start, _stop, arm, call
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -251,20 +251,10 @@ def test_timeouts_that_cannot_hold_at_the_rate_are_refused(tmp_path):
 
 
 # ------------------------------------------------------------------ in process
-class _WallClock(SimulatedClock):
-    """A simulated clock that claims to be a real one (so on-time arming applies) and wakes
-    late at the given sleeps."""
+class _WallClock(_LateClock):
+    """The late-waking simulated clock, claiming to be a real one (so on-time arming applies)."""
 
     simulated = False
-
-    def __init__(self, late: dict[int, float]):
-        super().__init__()
-        self.late, self.calls = late, 0
-
-    def sleep_until(self, t_s):
-        super().sleep_until(t_s)
-        self.t += self.late.get(self.calls, 0.0)
-        self.calls += 1
 
 
 def _runner(config, clock, n, sink=None, auto_arm=True, prof=None):

@@ -57,15 +57,8 @@ def _run_fast(tmp_path, sets, mu, geometry="optimized"):
 def _python_control_margins(gains, mu, geometry="optimized"):
     config, _ = load_config(overrides=[f"plant.mu={mu}", f"plant.geometry={geometry}"]
                             + [f"controller.{k}={v}" for k, v in gains.items()])
-    from sim_backend.model import continuous_model
-    dt = config.dt_s
-    m = continuous_model(config.plant)
-    plant = control.sample_system(control.ss(m.A, m.B, m.C, m.D), dt, method="zoh")
-    cp = config.controller
-    c = (control.tf([cp.kp], [1], dt)
-         + control.sample_system(control.tf([cp.ki], [1, 0]), dt, method="tustin")
-         + control.sample_system(control.tf([cp.kd, 0], [cp.tf, 1]), dt, method="tustin"))
-    loop = control.series(control.ss(c), plant)
+    from tests.test_robustness import _python_control_loop  # the loop built by python-control alone
+    loop, _plant = _python_control_loop(config)
     gm, pm, _, _, wgc, _ = control.stability_margins(loop)
     poles = control.feedback(loop, 1).poles()
     return 20 * math.log10(gm), pm, float(np.max(np.abs(poles)))
