@@ -5,27 +5,18 @@ Runs in the systemd guest as root. EXPR is a Python expression over the status r
 EXPR held, 1 when TIMEOUT_S ran out. A plain socket client (no ewbd import: fast in the guest).
 """
 import json
-import socket
 import sys
 import time
 
+from status_client import SOCKET, status
+
 timeout_s, expr = float(sys.argv[1]), sys.argv[2]
-path = sys.argv[3] if len(sys.argv) > 3 else "/run/ewbd/control.sock"
+path = sys.argv[3] if len(sys.argv) > 3 else SOCKET
 end = time.monotonic() + timeout_s
 last = None
 while True:
     try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-            s.settimeout(5)
-            s.connect(path)
-            s.sendall(b'{"cmd": "status"}\n')
-            buf = b""
-            while not buf.endswith(b"\n"):
-                chunk = s.recv(65536)
-                if not chunk:
-                    break
-                buf += chunk
-        last = json.loads(buf)
+        last = status(path, 5.0)
         if eval(expr, {"abs": abs}, dict(last)):  # noqa: S307  (the test's own expression)
             print(json.dumps(last))
             sys.exit(0)
