@@ -221,7 +221,7 @@ def cmd_protocol(args) -> int:
             print(f"ewbd: warning: {w}", file=sys.stderr)
     else:
         print(f"protocol version {proto.version}, {proto.bus_type} at {proto.bitrate} bit/s, "
-              f"DBC {proto.dbc_path if hasattr(proto, 'dbc_path') else 'firmware_protocol/ewb.dbc'}")
+              f"DBC {proto.dbc_path}")
         for name in proto.frames:
             cyc = proto.cycle_time_s(name, rate)
             print(f"  0x{proto.frame_id(name):03x} {name:<16} " + (f"every {cyc * 1e3:g} ms" if cyc else "on event"))

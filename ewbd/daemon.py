@@ -183,7 +183,7 @@ def new_logger(path: Path, config: EwbdConfig, raw_config: dict, pid: PID, drive
     return McapLogger(path, metadata=meta, attachments=attachments, with_plant=driver.plant_state() is not None,
                       blocking=blocking, batch_ticks=config.logging.batch_ticks,
                       max_queued_batches=config.logging.max_queued_batches, keep_columns=keep_columns,
-                      live_socket=live_socket, with_bus=hasattr(driver, "take_frames"))
+                      live_socket=live_socket, with_bus=driver.records_frames)
 
 
 def make_runner(config: EwbdConfig, driver, pid: PID, programme: Profile | None, *, fast: bool,

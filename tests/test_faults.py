@@ -12,6 +12,7 @@ import math
 import can
 import pytest
 
+from ewbd.loop.runner import NullSink
 from ewbd.safety import LoopState
 from tests.faultrig import PROTO, FaultRig
 
@@ -206,7 +207,7 @@ def test_consecutive_overruns_fault():
 
 
 def test_log_writer_failure_ends_the_run_in_the_safe_state():
-    class FailingSink:
+    class FailingSink(NullSink):
         def __init__(self):
             self.n = 0
 

@@ -53,6 +53,8 @@ class MotorDriver(ABC):
     supports_fast: ClassVar[bool] = False
     #: whether telemetry arrives over a bus (then staleness and heartbeat are supervised)
     on_bus: ClassVar[bool] = True
+    #: whether the backend records its raw frames (``take_frames``) for the log's /ewb/can
+    records_frames: ClassVar[bool] = False
 
     @abstractmethod
     def open(self) -> None:
@@ -105,6 +107,10 @@ class MotorDriver(ABC):
     def counters(self) -> dict:
         """Backend counters for the run's summary (frames, errors...); none by default."""
         return {}
+
+    def take_frames(self) -> bytes:
+        """The raw frames received and sent since the last call, packed (ewbd/canlog.py); none here."""
+        return b""
 
     def alive_counters(self) -> tuple[int, int]:
         """E2E alive counters of the newest telemetry frame and of the command sent last; -1 without a bus."""

@@ -88,6 +88,7 @@ class SocketCanDriver(MotorDriver):
     name = "socketcan"
     default_channel = "can0"
     supports_fast = False
+    records_frames = True
 
     def __init__(self, config, channel: str | None = None, interface: str = "socketcan", **_ignored: Any):
         self.config = config

@@ -159,8 +159,8 @@ class LoopRunner:
         self._wr = _Ring(stats_capacity)
         self.report = LoopReport()
         self.tick_count = 0  # read by watchdog monitors: progress of the loop
-        # a bus backend's raw frames, for a sink that logs them (a sink without log_frames: none)
-        self._take_frames = getattr(self.driver, "take_frames", None) if hasattr(sink, "log_frames") else None
+        # a bus backend's raw frames, handed to the sink with each tick
+        self._take_frames = self.driver.take_frames if self.driver.records_frames else None
         self._enc_t: float | None = None  # the encoder's last distinct sample (time, angle) and speed
         self._enc_a = 0.0
         self._enc_w = NAN
