@@ -281,7 +281,7 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
                "faults": {kind: rep.fault_counts.get(kind, 0) for kind in DETECTIONS},
                "events": [{"t_s": t - runner.start_s, "level": lv, "name": n, "message": m}
                           for t, lv, n, m in rep.events if lv >= WARNING or n == "state"][-200:]}
-    summary["loop"]["spin_s"] = getattr(runner.clock, "spin_s", 0.0)  # CPU time the hybrid wait spun (ewbd.loop.clock)
+    summary["loop"]["spin_s"] = runner.clock.spin_s  # CPU time the hybrid wait spun (ewbd.loop.clock)
     counters = driver.counters()
     if counters:
         summary["driver"] = counters

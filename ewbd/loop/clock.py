@@ -65,6 +65,7 @@ class SimulatedClock:
     """Time moves only when the loop sleeps: as fast as possible, deterministic."""
 
     simulated = True
+    spin_s = 0.0  # a simulated clock never spins
 
     def __init__(self, start_s: float = 0.0):
         self.t = start_s

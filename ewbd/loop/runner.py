@@ -147,7 +147,7 @@ class LoopRunner:
         cycle.setpoint_at = self.source.value
         self.scheduling = scheduling  # gain scheduling over mu (None: off)
         # a simulated clock is on time by construction
-        self.arm_after_ticks = 0 if getattr(clock, "simulated", False) else arm_after_ticks
+        self.arm_after_ticks = 0 if clock.simulated else arm_after_ticks
         self.on_time_ticks = 0  # consecutive ticks without an overrun
         self._estop_req, self._disarm_req = threading.Event(), threading.Event()
         self._estop_done: deque = deque()  # callbacks of the requesters (deque: thread-safe appends)
