@@ -10,12 +10,11 @@ import copy
 import math
 import re
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Mapping
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, conlist, model_validator
 
-from ewbd.controller import ControllerParams
 from ewbd.errors import ConfigError, SelfLockingError
 from sim_backend.params import PlantParams, SelfLockingDesign, SensorParams
 
@@ -23,6 +22,66 @@ DEFAULTS_FILE = Path(__file__).with_name("defaults") / "ewbd.yaml"
 # allow_inf_nan=False: a NaN or infinite value is never a setting (the walk in build_config names
 # the key for every section, the plant's and sensors' included)
 _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+
+
+# the controller section: the PID (ewbd/controller.py) takes it as is
+Method = Literal["forward_euler", "backward_euler", "tustin"]
+
+
+class ControllerParams(BaseModel):
+    # finite only: a NaN or infinite gain or limit would pass every comparison below and fault at the first tick
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+
+    # gains >= 0: a negative gain is positive feedback (the loop runs away)
+    kp: float = Field(ge=0, description="V/N")
+    ki: float = Field(ge=0, description="V/(N s)")
+    kd: float = Field(ge=0, description="V s/N")
+    tf: float = Field(ge=0, description="derivative filter time constant, s")
+    integral_method: Method
+    derivative_method: Method
+    output_min_v: float
+    output_max_v: float
+    anti_windup: Literal["none", "clamping", "back_calculation"]
+    tracking_time_s: float | None = Field(default=None, gt=0,
+                                          description="back-calculation Tt; default sqrt(Ti*Td)")
+    derivative_on: Literal["error", "measurement"]
+    setpoint_weight: float = Field(ge=0, description="b: weight of the setpoint in the P term")
+
+    @model_validator(mode="after")
+    def _check(self) -> "ControllerParams":
+        if self.output_min_v >= self.output_max_v:
+            raise ValueError("output_min_v must be below output_max_v")
+        if self.derivative_method == "forward_euler" and self.tf <= 0:
+            raise ValueError("tf must be > 0 with derivative_method forward_euler")
+        return self
+
+    def updated(self, changes: Mapping[str, Any]) -> "ControllerParams":
+        """These parameters with ``changes`` merged in, the whole section's rules checked again
+        (limits ordered, tf with forward Euler, ...). The one merge for config, service, scheduler,
+        tuning and replay. Raises ``ControllerChangeError`` naming the key."""
+        if not changes:
+            return self
+        try:
+            return ControllerParams.model_validate({**self.model_dump(), **changes})
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            raise ControllerChangeError(".".join(str(p) for p in err["loc"]), err["msg"]) from None
+
+    def tracking_time(self) -> float:
+        if self.tracking_time_s is not None:
+            return self.tracking_time_s
+        if self.kp > 0 and self.ki > 0 and self.kd > 0:
+            return ((self.kp / self.ki) * (self.kd / self.kp)) ** 0.5  # Astrom & Hagglund's sqrt(Ti Td)
+        return 0.1
+
+
+class ControllerChangeError(ConfigError):
+    """A change to the controller section breaks one of its rules: ``where`` is the key (empty for
+    a rule of the whole section), ``reason`` pydantic's message."""
+
+    def __init__(self, where: str, reason: str):
+        super().__init__(f"{where or 'controller'}: {reason}")
+        self.where, self.reason = where, reason
 
 
 class RealtimeParams(BaseModel):
@@ -264,11 +323,9 @@ class EwbdConfig(BaseModel):
             if s.mu >= tan_alpha:
                 raise ValueError(f"scheduling.sets: mu {s.mu:g} at or beyond self-locking (tan alpha {tan_alpha:.4f})")
             try:
-                ControllerParams.model_validate({**self.controller.model_dump(), **s.controller})
-            except ValidationError as exc:
-                err = exc.errors()[0]
-                raise ValueError(f"scheduling.sets: mu {s.mu:g}: {'.'.join(map(str, err['loc']))}: "
-                                 f"{err['msg']}") from None
+                self.controller.updated(s.controller)
+            except ControllerChangeError as exc:
+                raise ValueError(f"scheduling.sets: mu {s.mu:g}: {exc.where}: {exc.reason}") from None
         return self
 
 

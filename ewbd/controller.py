@@ -14,47 +14,9 @@ reference step gives the derivative kick a continuous controller gives.
 """
 from __future__ import annotations
 
-from typing import Literal
+from ewbd.config import ControllerParams, Method
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
-
-Method = Literal["forward_euler", "backward_euler", "tustin"]
-
-
-class ControllerParams(BaseModel):
-    # finite only: a NaN or infinite gain or limit would pass every comparison below and fault at the first tick
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
-
-    # gains >= 0: a negative gain is positive feedback (the loop runs away)
-    kp: float = Field(ge=0, description="V/N")
-    ki: float = Field(ge=0, description="V/(N s)")
-    kd: float = Field(ge=0, description="V s/N")
-    tf: float = Field(ge=0, description="derivative filter time constant, s")
-    integral_method: Method
-    derivative_method: Method
-    output_min_v: float
-    output_max_v: float
-    anti_windup: Literal["none", "clamping", "back_calculation"]
-    tracking_time_s: float | None = Field(default=None, gt=0,
-                                          description="back-calculation Tt; default sqrt(Ti*Td)")
-    derivative_on: Literal["error", "measurement"]
-    setpoint_weight: float = Field(ge=0, description="b: weight of the setpoint in the P term")
-
-    @model_validator(mode="after")
-    def _check(self) -> "ControllerParams":
-        if self.output_min_v >= self.output_max_v:
-            raise ValueError("output_min_v must be below output_max_v")
-        if self.derivative_method == "forward_euler" and self.tf <= 0:
-            raise ValueError("tf must be > 0 with derivative_method forward_euler")
-        return self
-
-    def tracking_time(self) -> float:
-        if self.tracking_time_s is not None:
-            return self.tracking_time_s
-        if self.kp > 0 and self.ki > 0 and self.kd > 0:
-            return ((self.kp / self.ki) * (self.kd / self.kp)) ** 0.5  # Astrom & Hagglund's sqrt(Ti Td)
-        return 0.1
-
+__all__ = ["PID", "ControllerParams", "Method", "integral_coefficients", "derivative_coefficients"]
 
 def integral_coefficients(ki: float, dt_s: float, method: Method) -> tuple[float, float]:
     """(bi0, bi1) of I(z) = (bi0 + bi1 z^-1)/(1 - z^-1) for Ki/s."""

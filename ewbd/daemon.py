@@ -292,7 +292,7 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
                              "bus_frames_logged": stats.frames_logged, "bus_frames_dropped": stats.frames_dropped}
         summary["log_data"] = stats.log  # what the file holds, in memory (not JSON: cmd_run takes it out)
     if live is not None:
-        summary["live"] = {**live, "dropped": getattr(stats, "live_dropped", 0)}
+        summary["live"] = {**live, "dropped": stats.live_dropped}
     return summary
 
 

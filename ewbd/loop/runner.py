@@ -21,6 +21,7 @@ from ewbd.loop.clock import Deadlines
 from ewbd.loop.cycle import ControlCycle
 from ewbd.loop.scheduling import Scheduling
 from ewbd.loop.setpoint import Programme, SetpointSource
+from ewbd.loop.sink import LogSink, NullSink
 from ewbd.mcaplog.records import LOOP_STATE_CODES
 from ewbd.profiles import Profile
 from ewbd.safety import LoopState, Safety
@@ -35,36 +36,6 @@ _STATS_CAPACITY = 1 << 20  # per-tick timing kept for percentiles (about 17 min 
 DEBUG, INFO, WARNING, ERROR, FATAL = Level
 
 
-class LogSink:
-    """Where the loop hands its ticks and events: the declared interface of every log sink
-    (``McapLogger``, the service's rotating sink). This base logs nothing (no --log)."""
-
-    def log_tick(self, values: tuple) -> None:
-        """One tick, order = ``TICK_FIELDS``. Loop thread only; must never wait (except in --fast)."""
-
-    def log_event(self, log_time_ns: int, level: int, name: str, message: str) -> None:
-        """One /ewb/events entry. Any thread."""
-
-    def log_frames(self, frames: bytes) -> None:
-        """The raw bus frames of a tick (packed ``ewbd.canlog.FRAME_STRUCT`` records). Loop thread only."""
-
-    def flush_pending(self) -> None:
-        """Hand the loop-side batch over now (loop thread; before the sink is swapped out)."""
-
-    def close(self):
-        """Finish the log; returns its statistics (None without one)."""
-        return None
-
-    @property
-    def writer_error(self) -> str | None:
-        return None
-
-    @property
-    def dropped_ticks(self) -> int:
-        return 0
-
-
-NullSink = LogSink
 
 
 @dataclass

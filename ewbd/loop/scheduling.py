@@ -95,7 +95,7 @@ class GainScheduler:
     def __init__(self, base: ControllerParams, sets: list[tuple[float, dict]], hysteresis_mu: float,
                  initial_mu: float):
         self.mus = [mu for mu, _ in sets]
-        self.params = [ControllerParams.model_validate({**base.model_dump(), **changes}) for _, changes in sets]
+        self.params = [base.updated(changes) for _, changes in sets]
         self.hysteresis_mu = hysteresis_mu
         # before the first estimate: the set nearest the configured (nominal) friction
         self.initial = min(range(len(self.mus)), key=lambda j: abs(self.mus[j] - initial_mu))

@@ -5,7 +5,7 @@ only) can start the writer process before numpy is imported.
 """
 from importlib import import_module
 
-_EXPORTS = {"LogPathError": ".errors", "LoggerStats": ".writer", "McapLogger": ".writer",
+_EXPORTS = {"LogPathError": ".errors", "LoggerStats": "ewbd.loop.sink", "McapLogger": ".writer",
             "TICK_FIELDS": ".records", "TICK_STRUCT": ".records", "pack_tick": ".records"}
 __all__ = sorted(_EXPORTS)
 

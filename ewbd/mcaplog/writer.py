@@ -14,11 +14,12 @@ import tempfile
 import threading
 import time
 import weakref
-from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
 
 from . import _ring, _spawn
+from ewbd.loop.sink import LoggerStats, LogSink
+
 from .errors import LogPathError
 from .records import TICK_SIZE, TICK_STRUCT
 
@@ -26,24 +27,6 @@ _SLOT_HDR = struct.Struct("<II")
 _U64 = struct.Struct("<Q")
 _U32 = struct.Struct("<I")
 BATCH_MAX_AGE_NS = 50_000_000  # hand a batch over after ~50 ms even if not full
-
-
-@dataclass
-class LoggerStats:
-    ticks_logged: int = 0
-    ticks_dropped: int = 0
-    batches_dropped: int = 0
-    events_logged: int = 0
-    events_dropped: int = 0
-    bytes_written: int = 0
-    writer_error: str | None = None
-    fast_path: bool = False
-    live_dropped: int = 0  # batches and events the writer could not hand to the live view (ewbd/live.py)
-    frames_logged: int = 0  # raw bus frames written (/ewb/can: ewbd/canlog.py)
-    frames_dropped: int = 0
-    #: with ``keep_columns``: what the file holds for the step table (a LogData of the ticks
-    #: and events written; None if the run was too long to keep or the writer failed)
-    log: object | None = None
 
 
 def check_log_path(path: Path, *, overwrite: bool = True) -> None:
@@ -61,7 +44,7 @@ def check_log_path(path: Path, *, overwrite: bool = True) -> None:
         raise LogPathError(f"log file {path}: not writable")
 
 
-class McapLogger:
+class McapLogger(LogSink):
     def __init__(
         self,
         path: str | Path,

@@ -21,8 +21,8 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from pydantic import ValidationError
 
+from ewbd.config import ControllerChangeError
 from ewbd.controller import PID, ControllerParams
 from ewbd.daemon import EarlySignals, make_runner, new_logger, open_backend, run_threaded, safe_close, start_live_view
 from ewbd.errors import LogPathError
@@ -132,7 +132,7 @@ class Service:
             self.sink.current, self.sink.path = new, path
         self._log_opened_s = time.monotonic()
         self.rotations += 1
-        self.live_dropped += getattr(old.close(), "live_dropped", 0)
+        self.live_dropped += old.close().live_dropped
         self._retention()
         return path
 
@@ -242,11 +242,9 @@ class Service:
         if name in ("set", "gains"):
             changes = cmd.controller if name == "gains" else {cmd.key.split(".", 1)[1]: float(cmd.value)}
             try:  # the whole section's own rules still hold (limits ordered, tf with forward Euler, ...)
-                params = ControllerParams.model_validate({**runner.pid.params.model_dump(), **changes})
-            except ValidationError as exc:
-                err = exc.errors()[0]
-                where = ".".join(str(p) for p in err["loc"]) or "controller"
-                return {"ok": False, "error": f"{name} refused: {where}: {err['msg']}"}
+                params = runner.pid.params.updated(changes)
+            except ControllerChangeError as exc:
+                return {"ok": False, "error": f"{name} refused: {exc}"}
             runner.retune_bumpless(params)
             # the next log file's config metadata shows the effective values, exactly
             self.raw = copy.deepcopy(self.raw)
@@ -339,5 +337,5 @@ class Service:
             early.restore()  # only now: a stop signal until here must not kill a log being closed
         return {"stopped_by": rep.stopped_by, "final_state": rep.final_state, "fault_kind": self.runner.safety.fault_kind,
                 "ticks": rep.ticks,
-                "rotations": self.rotations, "log": str(self.sink.path), "writer_error": getattr(stats, "writer_error", None),
-                "live": None if live is None else {**live, "dropped": self.live_dropped + getattr(stats, "live_dropped", 0)}}
+                "rotations": self.rotations, "log": str(self.sink.path), "writer_error": stats.writer_error,
+                "live": None if live is None else {**live, "dropped": self.live_dropped + stats.live_dropped}}

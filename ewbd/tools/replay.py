@@ -308,7 +308,7 @@ def replay(path: str, config_file: str | None = None, overrides: list[str] | Non
                 unreplayable.append({"t_s": (ch.log_time_ns - int(lt[0])) / 1e9, "tick": int(tk[k]), "change": ch.text})
                 continue
             upd = {key: v for key, v in ch.update.items() if f"controller.{key}" not in user_keys}
-            params = ControllerParams.model_validate({**pid.params.model_dump(), **upd}) if upd else pid.params
+            params = pid.params.updated(upd)
             if ch.kind != "controller" and armed_now and k > 0 and follows[k]:
                 # the loop's bumpless retune (LoopRunner.retune_bumpless): the same PID method, with the
                 # setpoint of the tick before

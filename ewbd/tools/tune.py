@@ -112,9 +112,7 @@ def search_bounds(tuning: TuningParams, structure: str) -> list[tuple[float, flo
 
 
 def controller_params(base: ControllerParams, values: dict[str, float | str]) -> ControllerParams:
-    data = base.model_dump()
-    data.update(values)
-    return ControllerParams.model_validate(data)
+    return base.updated(values)
 
 
 def rounded(values: dict[str, float | str], digits: int = SIGNIFICANT_DIGITS) -> dict[str, float | str]:
