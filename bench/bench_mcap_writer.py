@@ -14,7 +14,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import pytest  # noqa: E402
+
 from ewbd.mcaplog import McapLogger  # noqa: E402
+from tests import writer_faults  # noqa: E402
 
 
 def ticks(n: int, t0: int):
@@ -33,10 +36,11 @@ def ticks(n: int, t0: int):
 
 def run(n: int, public: bool, blocking: bool = True):
     data = ticks(n, time.time_ns())
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory() as d, pytest.MonkeyPatch.context() as mp:
+        if public:  # the test writer that finds no fast path (tests/writer_faults.py)
+            writer_faults.inject(mp, {"public_api_only": True})
         p = Path(d) / "bench.mcap"
-        lg = McapLogger(p, metadata={"config": {"bench": "1"}}, attachments=[], with_plant=True,
-                        blocking=blocking, _public_api_only=public)
+        lg = McapLogger(p, metadata={"config": {"bench": "1"}}, attachments=[], with_plant=True, blocking=blocking)
         lg.start()
         pc = time.perf_counter_ns
         costs = []

@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_perf.py                       # everything, ~6 min
     .venv/bin/python bench/bench_perf.py --only fast report    # the fast path only
+    .venv/bin/python bench/bench_perf.py --only tick --before /tmp/ewbd-before   # the tick in process, ~40 s
     .venv/bin/python bench/bench_perf.py --before /tmp/ewbd-before   # also the tree before, pair by pair
     .venv/bin/python bench/bench_perf.py --json out.json
 
@@ -14,18 +15,26 @@ Sections (each pair run one after the other, never at the same time; --pairs N, 
   loop.realtime.mlockall=true`` against ``cyclictest --policy=fifo -p 80``; SCHED_OTHER: the
   defaults against ``--policy=other``).  Per pair: lateness p99 of each (ewbd's from its summary,
   cyclictest's from its 1 us histogram), the ratio, ewbd's overrun rate (overruns per executed
-  tick) beside the share of cyclictest's samples beyond one period, ewbd's compute p99, and the
+  tick) beside the share of cyclictest's samples beyond one period, ewbd's compute p50 and p99, and the
   CPU the loop thread and the writer process used over the run (from /proc: schedstat of the
   loop thread -- the one whose timer slack is 1 ns, which it sets itself -- and of the writer child, sampled 1 s in and just before the end, as a
   share of one core; the loop's includes its spin).  Load average beside each pair.
 * ``fast``: pairs of whole processes, wall time around the subprocess as a user sees it:
   ``ewbd run --fast --profile programme --log FILE`` (30.5 s simulated), and the margin
-  ``--duration 20.5`` minus ``--duration 0.5`` (20 s simulated per difference).
+  ``--duration 20.5`` minus ``--duration 0.5`` (20 s simulated per difference); the margin
+  also in CPU seconds of the process and its writer (what a busy machine's waits leave out).
 * ``startup``: ``ewbd run --duration 0.5 --log FILE --json`` in real time: from the launch to
   the first tick's log time (its deadline, on the wall clock), read back from the log.
 * ``report``: ``ewbd report LOG`` of a 30.5 s log (the fast mode's programme log) as a whole
   process; and the same with the log cut in half (the decoding fallback of a truncated file).
 * ``size``: MCAP bytes per second of the real-time runs (in the ``rt`` lines).
+* ``tick``: the tick in process, one child process per tree and pair (no writer process, so no
+  other work beside it): the ``--fast`` loop on the model backend and a simulated clock with
+  each record packed as the writer's ``log_tick`` packs it (time per executed tick, and the
+  run's own per-phase p50: compute, read, update, write), and the record's build alone
+  (``timeit`` of the runner's log-one-tick call to a sink that keeps nothing, the best of 5).
+  Both in CPU time of the child (``time.process_time``): on a busy machine wall time also
+  counts the waits for a CPU.
 
 With ``--before DIR`` (a checkout of the tree before, e.g. ``git archive REV | tar -x -C DIR``)
 every pair gets a third run, of DIR's ewbd on the same machine right after (PYTHONPATH=DIR,
@@ -36,6 +45,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -46,7 +56,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# after PYTHONPATH: a ``tick`` child imports ewbd from the tree it measures
+sys.path.append(str(Path(__file__).resolve().parents[1]))
 
 from bench_loop import run_cyclictest  # noqa: E402
 
@@ -135,7 +146,8 @@ def run_ewbd_rt(fifo: bool, rate_hz: float, seconds: float, tmp: Path, tree: Pat
     return {"p99_us": lp["lateness_us_p99"], "p50_us": lp["lateness_us_p50"], "max_us": lp["lateness_us_max"],
             "overruns": lp["overruns"], "ticks_executed": lp["ticks_executed"],
             "overrun_rate": lp["overruns"] / max(1, lp["ticks_executed"]),
-            "compute_p99_us": lp["compute_us_p99"], "final_state": lp["final_state"],
+            "compute_p50_us": lp["compute_us_p50"], "compute_p99_us": lp["compute_us_p99"],
+            "final_state": lp["final_state"],
             "bytes_per_s": (lg.get("bytes_written") or 0) / seconds, "ticks_dropped": lg.get("ticks_dropped"),
             "spin_pct": lp.get("spin_s", 0.0) / seconds * 100.0,  # of one core: the hybrid wait's spin
             "cpu_loop_pct": cpu.get("loop"), "cpu_writer_pct": cpu.get("writer"),
@@ -164,13 +176,14 @@ def section_rt(args, tmp: Path) -> dict:
                                  **{f"before_{k}": v for k, v in bf.items()}})
                     print(f"  rt {rate:g} Hz {policy:5s} pair {i + 1}: before: ewbd p99 {bf['p99_us']:7.1f} us  ratio "
                           f"{pair['before_ratio']:.2f}  overruns {bf['overruns']} ({bf['overrun_rate'] * 100:.3f} %)  "
-                          f"compute p99 {bf['compute_p99_us']:.1f} us  CPU loop {_pct(bf['cpu_loop_pct'])} writer "
+                          f"compute p50/p99 {bf['compute_p50_us']:.1f}/{bf['compute_p99_us']:.1f} us  CPU loop "
+                          f"{_pct(bf['cpu_loop_pct'])} writer "
                           f"{_pct(bf['cpu_writer_pct'])}  {bf['bytes_per_s'] / 1000:.1f} kB/s", flush=True)
                 pairs.append(pair)
                 print(f"  rt {rate:g} Hz {policy:5s} pair {i + 1}: load {la}  cyclictest p99 {ct['p99_us']:7.1f} us "
                       f"(>1 period {share * 100:.3f} %)  ewbd p99 {ew['p99_us']:7.1f} us  ratio {pair['ratio']:.2f}  "
-                      f"overruns {ew['overruns']} ({ew['overrun_rate'] * 100:.3f} %)  compute p99 "
-                      f"{ew['compute_p99_us']:.1f} us  CPU loop {_pct(ew['cpu_loop_pct'])} writer "
+                      f"overruns {ew['overruns']} ({ew['overrun_rate'] * 100:.3f} %)  compute p50/p99 "
+                      f"{ew['compute_p50_us']:.1f}/{ew['compute_p99_us']:.1f} us  CPU loop {_pct(ew['cpu_loop_pct'])} writer "
                       f"{_pct(ew['cpu_writer_pct'])} (spin {ew['spin_pct']:.1f} %)  {ew['bytes_per_s'] / 1000:.1f} kB/s", flush=True)
             res[f"{rate:g}/{policy}"] = {"pairs": pairs, "median": _medians(pairs)}
     return res
@@ -187,20 +200,31 @@ def _medians(pairs: list[dict]) -> dict:
 
 
 # ------------------------------------------------------------------ whole processes
+def _children_cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)  # waited-for descendants: ewbd and its writer process
+    return ru.ru_utime + ru.ru_stime
+
+
 def timed(cmd: list[str], tree: Path | None, cwd: Path) -> float:
-    t0 = time.perf_counter()
+    return timed_cpu(cmd, tree, cwd)[0]
+
+
+def timed_cpu(cmd: list[str], tree: Path | None, cwd: Path) -> tuple[float, float]:
+    """(wall, CPU) seconds of the process; CPU counts its writer process too."""
+    t0, c0 = time.perf_counter(), _children_cpu_s()
     p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=cwd, env=env_for(tree))
-    dt = time.perf_counter() - t0
+    dt, dc = time.perf_counter() - t0, _children_cpu_s() - c0
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)}: exit {p.returncode}: {p.stderr[-2000:]}")
-    return dt
+    return dt, dc
 
 
-def fast_run(tree, tmp: Path, duration: float | None, log: Path) -> float:
+def fast_run(tree, tmp: Path, duration: float | None, log: Path) -> tuple[float, float]:
+    """(wall, CPU) seconds of ``ewbd run --fast``."""
     cmd = ewbd_cmd() + ["run", "--fast", "--profile", "programme", "--log", str(log), "--overwrite"]
     if duration is not None:
         cmd += ["--duration", repr(duration)]
-    return timed(cmd, tree, tmp)
+    return timed_cpu(cmd, tree, tmp)
 
 
 def startup_s(tree, tmp: Path) -> float:
@@ -236,13 +260,16 @@ def section_processes(args, tmp: Path, which: list[str]) -> dict:
         line = [f"pair {i + 1} (load {la}):"]
         for tree_name, tree in trees.items():
             if "fast" in which:
-                whole = fast_run(tree, tmp, None, tmp / "f.mcap")
-                short = fast_run(tree, tmp, 0.5, tmp / "f.mcap")
-                long_ = fast_run(tree, tmp, 20.5, tmp / "f.mcap")
+                whole, _ = fast_run(tree, tmp, None, tmp / "f.mcap")
+                short, short_cpu = fast_run(tree, tmp, 0.5, tmp / "f.mcap")
+                long_, long_cpu = fast_run(tree, tmp, 20.5, tmp / "f.mcap")
                 margin = 20.0 / max(long_ - short, 1e-9)
+                # per CPU second of the process and its writer: on a busy machine wall time also counts the waits
+                margin_cpu = 20.0 / max(long_cpu - short_cpu, 1e-9)
                 add("fast programme whole (s)", tree_name, whole)
                 add("fast margin (x real time)", tree_name, margin)
-                line.append(f"{tree_name}: fast {whole:.3f} s, margin {margin:.0f}x")
+                add("fast margin, CPU (sim s per CPU s)", tree_name, margin_cpu)
+                line.append(f"{tree_name}: fast {whole:.3f} s, margin {margin:.0f}x (CPU {margin_cpu:.0f}x)")
             if "startup" in which:
                 st = startup_s(tree, tmp)
                 add("start-up to the first tick (s)", tree_name, st)
@@ -259,24 +286,102 @@ def section_processes(args, tmp: Path, which: list[str]) -> dict:
             "fast_log_bytes_per_s": sizes}
 
 
+# ------------------------------------------------------------------ the tick, in process
+def tick_child(n_ticks: int, record_calls: int) -> dict:
+    """Run in a child whose PYTHONPATH is the tree measured (see ``section_tick``)."""
+    import timeit
+
+    import numpy as np
+
+    from ewbd.config import load_config
+    from ewbd.controller import PID
+    from ewbd.drivers.model import ModelDriver
+    from ewbd.loop.clock import SimulatedClock
+    from ewbd.loop.cycle import ControlCycle
+    from ewbd.loop.runner import LoopRunner
+    from ewbd.loop.sink import LogSink
+    from ewbd.mcaplog.records import TICK_SIZE, TICK_STRUCT
+    from ewbd.profiles import programme
+    from ewbd.safety import Safety
+
+    class PackingSink(LogSink):
+        """Packs each record as ``McapLogger.log_tick`` does, into one slot (no hand-over)."""
+
+        def __init__(self) -> None:
+            self.buf = bytearray(TICK_SIZE)
+
+        def log_tick(self, values: tuple) -> None:
+            TICK_STRUCT.pack_into(self.buf, 0, *values)
+
+    def runner(n: int, sink: LogSink) -> LoopRunner:
+        config, _ = load_config()
+        driver = ModelDriver(config)
+        driver.open()
+        return LoopRunner(cycle=ControlCycle(driver, PID(config.controller, config.dt_s), lambda t: 0.0),
+                          safety=Safety(config, on_bus=False), clock=SimulatedClock(), rate_hz=config.loop.rate_hz,
+                          n_ticks=n, sink=sink, epoch_offset_ns=0, auto_arm=True, with_plant=True,
+                          stop=threading.Event(), programme=programme())
+
+    r = runner(n_ticks, PackingSink())
+    t0 = time.process_time()  # CPU time: on a shared machine, wall time also counts the waits for a CPU
+    rep = r.run()
+    whole_ns = (time.process_time() - t0) / rep.ticks_executed * 1e9
+    r = runner(200, LogSink())
+    r.run()  # armed, with a sample: the record of an armed tick
+    s = r.cycle.sample
+    log_one = getattr(r, "_log_tick", None) or r._record  # the same arguments in both trees
+    record_ns = min(timeit.repeat(lambda: log_one(5, 123, s, 1.0, True, 3.0, 20.0, 0), timer=time.process_time,
+                                  number=record_calls // 5, repeat=5)) / (record_calls // 5) * 1e9
+    p50 = {name: float(np.median(np.asarray(getattr(rep, f"{name}_us"), dtype=float)))
+           for name in ("compute", "read", "update", "write")}
+    return {"tick_whole_ns": whole_ns, "record_build_ns": record_ns,
+            **{f"{name}_p50_ns": v * 1e3 for name, v in p50.items()}}
+
+
+def section_tick(args) -> dict:
+    trees = {"after": None}
+    if args.before:
+        trees["before"] = Path(args.before).resolve()
+    runs: dict[str, list[dict]] = {t: [] for t in trees}
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--tick-child", "--tick-ticks", str(args.tick_ticks)]
+    for i in range(args.pairs):
+        line = [f"pair {i + 1} (load {load()}):"]
+        for tree_name, tree in trees.items():
+            p = subprocess.run(cmd, capture_output=True, text=True, env=env_for(tree), check=True)
+            r = json.loads(p.stdout)
+            runs[tree_name].append(r)
+            line.append(f"{tree_name}: tick {r['tick_whole_ns'] / 1e3:.2f} us CPU, record build "
+                        f"{r['record_build_ns']:.0f} ns")
+        print("  " + "  ".join(line), flush=True)
+    return {t: {"runs": v, "median": _medians(v)} for t, v in runs.items()}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=6.0, help="length of each real-time run")
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 2000.0])
     ap.add_argument("--policies", nargs="+", choices=["fifo", "other"], default=["fifo", "other"])
-    ap.add_argument("--only", nargs="+", choices=["rt", "fast", "startup", "report"],
-                    default=["rt", "fast", "startup", "report"])
+    ap.add_argument("--only", nargs="+", choices=["rt", "fast", "startup", "report", "tick"],
+                    default=["rt", "fast", "startup", "report", "tick"])
     ap.add_argument("--before", metavar="DIR", help="also run the tree in DIR (before), pair by pair")
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--tick-child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--tick-ticks", type=int, default=30_000, help="ticks of each in-process loop run (tick)")
     args = ap.parse_args()
+    if args.tick_child:
+        print(json.dumps(tick_child(args.tick_ticks, 200_000)))
+        return 0
     res: dict = {"load_at_start": load(), "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        procs = [w for w in args.only if w != "rt"]
+        procs = [w for w in args.only if w not in ("rt", "tick")]
         if procs:
             print("whole processes (fast / start-up / report):", flush=True)
             res["processes"] = section_processes(args, tmp, procs)
+        if "tick" in args.only:
+            print(f"the tick in process ({args.tick_ticks} ticks of --fast, no writer process):", flush=True)
+            res["tick"] = section_tick(args)
         if "rt" in args.only:
             print(f"real time, {args.seconds:g} s runs, full logging:", flush=True)
             res["rt"] = section_rt(args, tmp)
@@ -292,20 +397,32 @@ def print_summary(res: dict) -> None:
     pr = res.get("processes")
     if pr:
         for name, d in pr["rows"].items():
-            print(f"  {name:34s} " + "  ".join(f"{t} {v['median']:.3f}" for t, v in d.items()))
+            ratio = f"  after/before {d['after']['median'] / d['before']['median']:.3f}" if "before" in d else ""
+            print(f"  {name:34s} " + "  ".join(f"{t} {v['median']:.3f}" for t, v in d.items()) + ratio)
         print("  fast-mode log, bytes per second of run: " +
               "  ".join(f"{t} {v:,.0f}" for t, v in pr["fast_log_bytes_per_s"].items()))
+    tick = res.get("tick")
+    if tick:
+        for key, name in (("tick_whole_ns", "tick in process, CPU (ns)"),
+                          ("record_build_ns", "record build alone (ns)"),
+                          ("compute_p50_ns", "compute p50 (ns)"), ("read_p50_ns", "read p50 (ns)"),
+                          ("update_p50_ns", "update p50 (ns)"), ("write_p50_ns", "write p50 (ns)")):
+            vals = {t: d["median"][key] for t, d in tick.items()}
+            ratio = f"  after/before {vals['after'] / vals['before']:.3f}" if "before" in vals else ""
+            print(f"  {name:34s} " + "  ".join(f"{t} {v:.0f}" for t, v in vals.items()) + ratio)
     for key, d in res.get("rt", {}).items():
         m = d["median"]
         print(f"  rt {key:12s} cyclictest p99 {m['cyclictest_p99_us']:7.1f} us  ewbd p99 {m['ewbd_p99_us']:7.1f} us  "
               f"ratio {m['ratio']:.2f}  overruns {m['ewbd_overrun_rate'] * 100:.3f} % vs cyclictest >1 period "
-              f"{m['cyclictest_over_period'] * 100:.3f} %  compute p99 {m['ewbd_compute_p99_us']:.1f} us  "
+              f"{m['cyclictest_over_period'] * 100:.3f} %  compute p50/p99 {m['ewbd_compute_p50_us']:.1f}/"
+              f"{m['ewbd_compute_p99_us']:.1f} us  "
               f"CPU loop {_pct(m.get('ewbd_cpu_loop_pct'))} (spin {m['ewbd_spin_pct']:.1f} %) writer "
               f"{_pct(m.get('ewbd_cpu_writer_pct'))}  "
               f"{m['ewbd_bytes_per_s'] / 1000:.1f} kB/s")
         if "before_p99_us" in m:
             print(f"  rt {key:12s} before: ewbd p99 {m['before_p99_us']:7.1f} us  ratio {m['before_ratio']:.2f}  overruns "
-                  f"{m['before_overrun_rate'] * 100:.3f} %  compute p99 {m['before_compute_p99_us']:.1f} us  CPU loop "
+                  f"{m['before_overrun_rate'] * 100:.3f} %  compute p50/p99 {m['before_compute_p50_us']:.1f}/"
+                  f"{m['before_compute_p99_us']:.1f} us  CPU loop "
                   f"{_pct(m.get('before_cpu_loop_pct'))} writer {_pct(m.get('before_cpu_writer_pct'))}  "
                   f"{m['before_bytes_per_s'] / 1000:.1f} kB/s")
 

@@ -1,4 +1,4 @@
-"""The raw bus in the log (/ewb/can) and `ewbd can-export`.
+"""The raw bus in the log (/ewb/can): one frame's record layout, packing and encoding.
 
 On the SocketCAN backend every frame the daemon receives (error frames too) and every frame it
 sends goes into the MCAP on a channel of its own, through the same writer path as the ticks:
@@ -13,15 +13,14 @@ of the send call on CLOCK_REALTIME (``time.time_ns()`` right after ``bus.send`` 
 kernel transmit timestamp -- the daemon does not receive its own frames back
 (``receive_own_messages`` would double the receive path's work every tick).
 
-`ewbd can-export LOG.mcap --format log|asc|blf [-o FILE]` writes the frames with python-can's
-writers (candump ``-L`` log, Vector ASC, BLF), in timestamp order, for can-utils
-(``canplayer``), CANalyzer/CANoe and SavvyCAN.
+The rule: this module is the frame record and nothing that reads a log -- the drivers and the
+log writer (layer 3) import it, so it imports nothing above them. `ewbd can-export`, which
+reads the frames back out of a log, is an offline tool: ewbd/tools/can_export.py.
 """
 from __future__ import annotations
 
 import struct
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -104,84 +103,3 @@ def encode_frames(blob: bytes) -> tuple[np.ndarray, list[bytes]]:
     for i in range(8):
         out[f"d{i}"] = fr["data"][:, i]
     return fr["timestamp_ns"], [bytes(r) for r in raw]
-
-
-# ---------------------------------------------------------------------------------- can-export
-FORMATS = {"log": ".log", "asc": ".asc", "blf": ".blf"}
-
-
-def frames_of(log, path: str) -> list:
-    """The log's /ewb/can frames as python-can Messages, in timestamp order (stable)."""
-    import can
-
-    from ewbd.tools.report import LogReadError
-    td = log.topics.get(CAN_TOPIC)
-    if td is None or len(td) == 0:
-        backend = log.metadata.get("config", {}).get("backend", "?")
-        raise LogReadError(f"log file {path}: no {CAN_TOPIC} frames (the raw bus is logged on the SocketCAN "
-                           f"backend; this log's backend: {backend})")
-    order = np.argsort(td["timestamp_ns"], kind="stable")
-    data = np.stack([td[f"d{i}"] for i in range(8)], axis=1).astype(np.uint8)
-    out = []
-    for k in order.tolist():
-        dlc = int(td["dlc"][k])
-        out.append(can.Message(timestamp=int(td["timestamp_ns"][k]) / 1e9, arbitration_id=int(td["id"][k]),
-                               is_extended_id=bool(td["extended"][k]), is_error_frame=bool(td["error_frame"][k]),
-                               is_remote_frame=bool(td["remote_frame"][k]), is_rx=bool(td["rx"][k]), dlc=dlc,
-                               data=bytes(data[k, :dlc]), check=False))
-    return out
-
-
-def write_frames(frames: list, fmt: str, out: Path, channel: str) -> None:
-    import can
-    writer_cls = {"log": can.CanutilsLogWriter, "asc": can.ASCWriter, "blf": can.BLFWriter}[fmt]
-    w = writer_cls(str(out), channel=channel) if fmt == "log" else writer_cls(str(out))
-    try:
-        for m in frames:
-            if fmt != "log":
-                m.channel = 1  # Vector tools number channels from 1
-            w.on_message_received(m)
-    finally:
-        w.stop()
-
-
-def cmd_can_export(args) -> int:
-    import sys
-
-    from ewbd.errors import LogPathError
-    from ewbd.tools.report import load
-    fmt = args.format
-    src = Path(args.log)
-    out = Path(args.output) if args.output else src.with_suffix(FORMATS[fmt])
-    if out.suffix.lower() != FORMATS[fmt]:
-        raise LogPathError(f"output file {out}: the {fmt} format wants the extension {FORMATS[fmt]}")
-    if out.resolve() == src.resolve():
-        raise LogPathError(f"output file {out}: is the log itself")
-    if out.exists() and not args.overwrite:
-        raise LogPathError(f"output file {out}: exists (not overwritten; give --overwrite to replace it)")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise LogPathError(f"output file {out}: directory {parent} does not exist")
-    log = load(src)
-    frames = frames_of(log, str(src))
-    channel = log.metadata.get("config", {}).get("channel") or "can0"
-    tmp = out.with_name(out.name + ".part")
-    try:
-        write_frames(frames, fmt, tmp, channel)
-        tmp.replace(out)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise LogPathError(f"output file {out}: cannot write ({exc.strerror or exc})") from None
-    rx = sum(1 for m in frames if m.is_rx)
-    print(f"ewbd can-export: {len(frames)} frames ({rx} received, {len(frames) - rx} sent) -> {out}"
-          + (" (the log is truncated: frames up to its last chunk)" if log.truncated else ""), file=sys.stderr)
-    return 0
-
-
-def add_parsers(sub) -> None:
-    p = sub.add_parser("can-export", help="the raw bus of a SocketCAN log as candump .log, Vector ASC or BLF")
-    p.add_argument("log", metavar="LOG.mcap")
-    p.add_argument("--format", choices=tuple(FORMATS), required=True)
-    p.add_argument("-o", "--output", metavar="FILE", help="default: the log's name with the format's extension")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
-    p.set_defaults(func=cmd_can_export)

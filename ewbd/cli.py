@@ -34,7 +34,7 @@ def _rate(args) -> list[str]:
 
 def _checked_ticks(args, config, profile, *, in_memory: bool = False) -> int:
     """The run's length (--duration, else the profile's) within its bounds, before anything is made."""
-    from ewbd.engine import checked_ticks
+    from ewbd.programmes import checked_ticks
     if args.duration is None:
         return checked_ticks(profile.duration_s, config.loop.rate_hz, f"profile {profile.name}", in_memory=in_memory)
     return checked_ticks(args.duration, config.loop.rate_hz, f"--duration {args.duration:g}", in_memory=in_memory)
@@ -65,9 +65,9 @@ def cmd_design(args) -> int:
 def cmd_simulate(args) -> int:
     from ewbd.engine import simulate
     from ewbd.metrics import format_table, metrics_of_result
-    from ewbd.profiles import parse_profile
+    from ewbd.programmes import parse_programme
     config, _ = _load(args, _rate(args))
-    profile = parse_profile(args.profile)
+    profile = parse_programme(args.profile)
     _checked_ticks(args, config, profile, in_memory=True)
     result = simulate(config, profile, args.duration)
     steps = metrics_of_result(result)
@@ -119,9 +119,9 @@ def cmd_run(args) -> int:
 
     from ewbd import daemon
     from ewbd.errors import RunFaulted
-    from ewbd.profiles import parse_profile
+    from ewbd.programmes import parse_programme
     config, raw = _load(args, _rate(args))
-    profile = parse_profile(args.profile)
+    profile = parse_programme(args.profile)
     _checked_ticks(args, config, profile)
     live_view = _live_view(args)
     created: list[Path] = []
@@ -238,63 +238,17 @@ def _bad(message: str) -> EwbdError:
     return ConfigError(message)
 
 
-def run_firmware(config, channel: str, rate_hz: float, duration_s: float | None,
-                 interface: str = "socketcan", **sim_kwargs) -> int:
-    """`ewbd firmware-sim`: the simulated driver board (sim_backend.firmware_sim) on ``channel``
-    at its own fixed rate until SIGTERM/SIGINT or ``duration_s``; output off on the way out."""
-    import signal
-
-    from ewbd.errors import InterfaceError
-    from ewbd.loop.clock import Deadlines, MonotonicClock
-    from firmware_protocol import DRIVER_NODE
-    from firmware_protocol.bus import BusUnavailable, open_bus
-    from sim_backend.firmware_sim import FirmwareSim
-    try:
-        bus, _ = open_bus(DRIVER_NODE, channel, config.can.bitrate, interface)
-    except BusUnavailable as exc:
-        raise InterfaceError(str(exc)) from None
-    stop = []
-
-    def on_signal(signum, _frame):
-        stop.append(signum)
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        sim = FirmwareSim(config, bus, rate_hz, **sim_kwargs)
-        clock = MonotonicClock()
-        start = clock.now()
-        dl = Deadlines(start, sim.dt_s)
-        end = None if duration_s is None else start + duration_s
-        print(f"ewbd firmware-sim: {channel} ({interface}), {sim.rate_hz:g} Hz, protocol v{sim.protocol_version}, "
-              f"command timeout {sim.command_timeout_s:g} s", file=sys.stderr, flush=True)
-        missed = 0
-        while not stop:
-            clock.sleep_until(dl.deadline_s)
-            now = clock.now()
-            if end is not None and now >= end:
-                break
-            sim.step(now, 1 + missed)
-            missed = dl.advance(clock.now())
-        sim.output_off()
-        c = sim.counters()
-        print("ewbd firmware-sim: stopped (" + ", ".join(f"{k} {v}" for k, v in c.items())
-              + f", overruns {dl.overruns}, skipped {dl.skipped}, faults 0x{sim.faults:x})",
-              file=sys.stderr, flush=True)
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        bus.shutdown()
-    return 0
-
-
 def cmd_firmware_sim(args) -> int:
     if args.rate is not None and not args.rate > 0:
         raise _bad(f"--rate {args.rate:g}: must be > 0 Hz")
     if args.duration is not None and args.duration < 0:
         raise _bad(f"--duration {args.duration:g}: must be >= 0 s")
-    config, _ = _load(args, [f"loop.rate_hz={args.rate!r}"] if args.rate is not None else [])
+    from ewbd.loop.clock import Deadlines, MonotonicClock
+    from sim_backend.node import run_firmware
+    config, _ = _load(args, _rate(args))
     channel = args.channel or config.can.channel or "vcan0"
-    return run_firmware(config, channel, config.loop.rate_hz, args.duration, args.interface)
+    return run_firmware(config, channel, config.loop.rate_hz, args.duration, args.interface,
+                        clock=MonotonicClock(), deadlines_from=Deadlines)
 
 
 def add_firmware_sim_parser(subparsers) -> None:
@@ -312,18 +266,7 @@ def add_firmware_sim_parser(subparsers) -> None:
     p.set_defaults(func=cmd_firmware_sim)
 
 
-#: subcommands whose modules take long to import (scipy, python-control, pydantic: most of a
-#: second): their parsers are built only for their own command or for --help, so that `ewbd run`
-#: and `ewbd report` do not pay for them at start-up
-LAZY_COMMANDS = {"tune": "ewbd.tools.tune", "robustness": "ewbd.tools.tune", "identify": "ewbd.tools.identify", "motor-curve": "ewbd.tools.identify",
-                 "replay": "ewbd.tools.replay", "can-export": "ewbd.canlog"}
-
-
-def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    """The parser; with ``command``, the lazy subcommands other than that one are left out."""
-    parser = OneLineParser(prog="ewbd", description="Electronic wedge brake rig controller daemon")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
+def _add_design_parser(sub) -> None:
     p = sub.add_parser("design", help="sizing of the EWB (reference section 4) and the plant's model")
     _config_args(p)
     p.add_argument("--geometry", choices=("optimized", "normal"))
@@ -333,6 +276,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.set_defaults(func=cmd_design)
 
+
+def _add_run_parser(sub) -> None:
     p = sub.add_parser("run", help="the daemon: fixed-rate loop on a backend, MCAP log (default command)")
     _config_args(p)
     p.add_argument("--backend", default="sim", help="sim (model plant, default) | socketcan | vcan")
@@ -350,6 +295,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--live-port", type=int, metavar="PORT", help="its port (default 8765; 0: any free one)")
     p.set_defaults(func=cmd_run)
 
+
+def _add_serve_parser(sub) -> None:
     p = sub.add_parser("serve", help="service mode (systemd): loop until stopped, driven through ewbctl")
     _config_args(p)
     p.add_argument("--backend", help="overrides service.backend")
@@ -358,12 +305,16 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="control socket (sets service.socket; default: $EWBD_SOCKET, else the config's)")
     p.set_defaults(func=cmd_serve)
 
+
+def _add_report_parser(sub) -> None:
     p = sub.add_parser("report", help="step metrics of a logged run; --plot draws it")
     p.add_argument("logs", metavar="LOG.mcap", nargs="+", help="a log, or two (A B) to compare side by side")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="FILE.png", help="draw the run (.png, .svg, .pdf, ...: matplotlib's formats)")
     p.set_defaults(func=cmd_report)
 
+
+def _add_protocol_parser(sub) -> None:
     p = sub.add_parser("protocol", help="the CAN protocol (from the DBC): frames, --bus-load")
     p.add_argument("--bus-load", action="store_true", help="bus load with worst-case bit stuffing")
     p.add_argument("--rate", type=float, metavar="HZ", help="control rate (default 1000)")
@@ -371,8 +322,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_protocol)
 
-    add_firmware_sim_parser(sub)
 
+def _add_simulate_parser(sub) -> None:
     p = sub.add_parser("simulate", help="closed loop on the model, simulated clock, no I/O: step metrics")
     _config_args(p)
     p.add_argument("--profile", default="programme", metavar="SPEC",
@@ -382,6 +333,26 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
 
+
+#: the subcommands cli.py declares itself, in the order --help lists them
+BUILT_IN_PARSERS = (_add_design_parser, _add_run_parser, _add_serve_parser, _add_report_parser, _add_protocol_parser,
+                    add_firmware_sim_parser, _add_simulate_parser)
+
+
+#: subcommands whose modules take long to import (scipy, python-control, pydantic: most of a
+#: second): their parsers are built only for their own command or for --help, so that `ewbd run`
+#: and `ewbd report` do not pay for them at start-up
+LAZY_COMMANDS = {"tune": "ewbd.tools.tune", "robustness": "ewbd.tools.tune", "identify": "ewbd.tools.identify", "motor-curve": "ewbd.tools.identify",
+                 "replay": "ewbd.tools.replay", "can-export": "ewbd.tools.can_export",
+                 "check": "ewbd.check.command"}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``command``, the lazy subcommands other than that one are left out."""
+    parser = OneLineParser(prog="ewbd", description="Electronic wedge brake rig controller daemon")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for add_parser in BUILT_IN_PARSERS:
+        add_parser(sub)
     import importlib
     for module in dict.fromkeys(LAZY_COMMANDS.values()):  # their add_parsers(sub), only when needed
         if command is None or LAZY_COMMANDS.get(command) == module:

@@ -404,17 +404,20 @@ def read_config_file(path: str | Path) -> str:
         raise ConfigError(f"config file {path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
 
 
-def _merge(base: dict, over: dict, prefix: str = "") -> dict:
+def merge_config(base: dict, over: dict) -> dict:
+    """``over`` merged into a copy of ``base`` key by key: a mapping in both is merged, any other value replaced."""
     out = copy.deepcopy(base)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v, f"{prefix}{k}.")
+            out[k] = merge_config(out[k], v)
         else:
             out[k] = v
     return out
 
 
-def _apply_set(data: dict, assignment: str) -> None:
+def apply_set(data: dict, assignment: str) -> None:
+    """One ``--set KEY=VALUE`` into the plain config dict ``data``, in place: the dotted key must
+    exist already (an unknown key is named with what is allowed there); the value is YAML."""
     key, sep, raw = assignment.partition("=")
     if not sep or not key:
         raise ConfigError(f"--set {assignment!r}: expected KEY=VALUE, e.g. plant.mu=0.4")
@@ -492,7 +495,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
             user = {}
         if not isinstance(user, dict):
             raise ConfigError(f"config file {path}: expected a mapping of sections (plant, controller, loop, ...)")
-        data = _merge(data, user)
+        data = merge_config(data, user)
     for assignment in overrides:
-        _apply_set(data, assignment)
+        apply_set(data, assignment)
     return build_config(data, str(path or "defaults")), data

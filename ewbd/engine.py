@@ -6,7 +6,6 @@ backend and records the sampled signals.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -14,9 +13,11 @@ import numpy as np
 from ewbd.config import EwbdConfig
 from ewbd.controller import PID
 from ewbd.drivers.model import ModelDriver
-from ewbd.errors import ConfigError
 from ewbd.loop.cycle import ControlCycle
 from ewbd.profiles import Profile
+# the run length's bounds live with the programme, below the daemon that checks them too
+# (MAX_RUN_S and MAX_SIMULATE_TICKS stay importable from here, as before)
+from ewbd.programmes import MAX_RUN_S, MAX_SIMULATE_TICKS, checked_ticks  # noqa: F401
 
 
 @dataclass(frozen=True)
@@ -44,34 +45,6 @@ class SimResult:
 
 
 _SIGNALS = [f.name for f in fields(SimResult)][1:]
-
-
-#: The longest run: a day (227 kB of MCAP per second at 1 kHz); longer belongs to `ewbd serve`,
-#: which rotates its log files.
-MAX_RUN_S = 86_400.0
-#: simulate() keeps every sample in memory (~0.6 kB each): 500 s at 1 kHz is ~300 MB.
-MAX_SIMULATE_TICKS = 500_000
-
-
-def n_ticks(duration_s: float, rate_hz: float) -> int:
-    """Samples from t = 0 to t = duration inclusive."""
-    return int(duration_s * rate_hz + 1e-9) + 1
-
-
-def checked_ticks(duration_s: float, rate_hz: float, source: str, *, in_memory: bool = False) -> int:
-    """n_ticks of a run, or ConfigError naming ``source`` (e.g. "--duration 1e+12") and the bound.
-
-    ``in_memory``: the samples are kept (simulate), so the tighter MAX_SIMULATE_TICKS applies."""
-    if not (duration_s >= 0 and math.isfinite(duration_s)):
-        raise ConfigError(f"{source}: the run length must be a finite number of seconds >= 0 (got {duration_s!r})")
-    if duration_s > MAX_RUN_S:
-        raise ConfigError(f"{source}: {duration_s:g} s is longer than the maximum run of {MAX_RUN_S:g} s "
-                          "(use `ewbd serve` for longer)")
-    n = n_ticks(duration_s, rate_hz)
-    if in_memory and n > MAX_SIMULATE_TICKS:
-        raise ConfigError(f"{source}: {duration_s:g} s at {rate_hz:g} Hz is {n} samples; simulate keeps each in "
-                          f"memory, at most {MAX_SIMULATE_TICKS} ({MAX_SIMULATE_TICKS / rate_hz:g} s at this rate)")
-    return n
 
 
 def simulate(config: EwbdConfig, profile: Profile, duration_s: float | None = None) -> SimResult:

@@ -152,8 +152,59 @@ def _pieces(levels: list[float], period_s: float) -> tuple[list[float], list[flo
     return times, values
 
 
-def build(kind: str, settings: dict[str, float]) -> Experiment:
-    """The experiment ``kind`` with ``settings`` (validated; ``ProfileError`` naming the key)."""
+def _steps(s: dict[str, float], a: float, T: float, active_s: float) -> tuple[list[float], list[float]]:
+    """ident-steps: levels a * (1/3, 2/3, 1) as doublet pairs (or, on the disc, unipolar steps)."""
+    levels: list[float] = []
+    fracs = (1 / 3, 2 / 3, 1.0)
+    pattern = (lambda L: [L, 0.0]) if s["on_disc"] else (lambda L: [L, -L, -L, L, 0.0])
+    i = 0
+    while (len(levels) + len(pattern(1.0))) * T <= active_s + 1e-9:
+        levels += pattern(a * fracs[i % 3])
+        i += 1
+    if not levels:
+        raise ProfileError("profile ident-steps: duration_s - tail_s must hold at least one doublet pair (5 step_s)")
+    return _pieces(levels, T)
+
+
+def _prbs(s: dict[str, float], a: float, T: float, active_s: float) -> tuple[list[float], list[float]]:
+    """ident-prbs: the Manchester-coded sequence, one bit per 2 clock_s."""
+    n_bits = _whole(active_s, 2 * T)
+    if n_bits < 8:
+        raise ProfileError(f"profile ident-prbs: duration_s - tail_s holds only {n_bits} bits of 2 clock_s (need 8)")
+    levels: list[float] = []
+    for b in _lfsr_bits(n_bits, int(s["seed"])):
+        levels += [a, -a] if b else [-a, a]
+    return _pieces(levels, T)
+
+
+def _ramp(_s: dict[str, float], a: float, T: float, active_s: float) -> tuple[list[float], list[float]]:
+    """ident-ramp: whole triangles 0 -> +a -> 0 -> -a -> 0, each leg ramp_s."""
+    n = _whole(active_s, 4 * T)
+    if n < 1:
+        raise ProfileError("profile ident-ramp: duration_s - tail_s must hold one triangle (4 ramp_s)")
+    times: list[float] = []
+    values: list[float] = []
+    for j in range(n):
+        t0 = 4 * T * j
+        times += [t0, t0 + T, t0 + 2 * T, t0 + 3 * T]
+        values += [0.0, a, 0.0, -a]
+    times.append(4 * T * n)
+    values.append(0.0)
+    return times, values
+
+
+def _whole(active_s: float, span_s: float) -> int:
+    """How many whole spans fit in the active part (a rounding error short still counts)."""
+    return int(active_s / span_s + 1e-9)
+
+
+#: per experiment: its period setting (> 0, >= 2 loop periods) and the voltage table it builds
+_PERIOD_KEY = {"ident-steps": "step_s", "ident-prbs": "clock_s", "ident-ramp": "ramp_s"}
+_TABLE = {"ident-steps": _steps, "ident-prbs": _prbs, "ident-ramp": _ramp}
+
+
+def _settings(kind: str, settings: dict[str, float]) -> dict[str, float]:
+    """The defaults of ``kind`` with ``settings`` in, each checked (``ProfileError`` naming the key)."""
     s = dict(_DEFAULTS[kind])
     for k, v in settings.items():
         if k not in s:
@@ -166,46 +217,17 @@ def build(kind: str, settings: dict[str, float]) -> Experiment:
         raise ProfileError(f"profile {kind}: duration_s {dur:g} must be in (0, {MAX_DURATION_S:g}] s")
     if not 0 <= tail < dur:
         raise ProfileError(f"profile {kind}: tail_s {tail:g} must be in [0, duration_s)")
-    active = dur - tail
-    if kind == "ident-steps":
-        T = s["step_s"]
-        if not T > 0:
-            raise ProfileError(f"profile {kind}: step_s must be > 0")
-        levels: list[float] = []
-        fracs = (1 / 3, 2 / 3, 1.0)
-        pattern = (lambda L: [L, 0.0]) if s["on_disc"] else (lambda L: [L, -L, -L, L, 0.0])
-        i = 0
-        while (len(levels) + len(pattern(1.0))) * T <= active + 1e-9:
-            levels += pattern(a * fracs[i % 3])
-            i += 1
-        if not levels:
-            raise ProfileError(f"profile {kind}: duration_s - tail_s must hold at least one doublet pair (5 step_s)")
-        times, values = _pieces(levels, T)
-    elif kind == "ident-prbs":
-        T = s["clock_s"]
-        if not T > 0:
-            raise ProfileError(f"profile {kind}: clock_s must be > 0")
-        n_bits = int(active / (2 * T) + 1e-9)
-        if n_bits < 8:
-            raise ProfileError(f"profile {kind}: duration_s - tail_s holds only {n_bits} bits of 2 clock_s (need 8)")
-        levels = []
-        for b in _lfsr_bits(n_bits, int(s["seed"])):
-            levels += [a, -a] if b else [-a, a]
-        times, values = _pieces(levels, T)
-    else:
-        T = s["ramp_s"]
-        if not T > 0:
-            raise ProfileError(f"profile {kind}: ramp_s must be > 0")
-        n = int(active / (4 * T) + 1e-9)
-        if n < 1:
-            raise ProfileError(f"profile {kind}: duration_s - tail_s must hold one triangle (4 ramp_s)")
-        times, values = [], []
-        for j in range(n):
-            t0 = 4 * T * j
-            times += [t0, t0 + T, t0 + 2 * T, t0 + 3 * T]
-            values += [0.0, a, 0.0, -a]
-        times.append(4 * T * n)
-        values.append(0.0)
+    key = _PERIOD_KEY[kind]
+    if not s[key] > 0:
+        raise ProfileError(f"profile {kind}: {key} must be > 0")
+    return s
+
+
+def build(kind: str, settings: dict[str, float]) -> Experiment:
+    """The experiment ``kind`` with ``settings`` (validated; ``ProfileError`` naming the key)."""
+    s = _settings(kind, settings)
+    dur = s["duration_s"]
+    times, values = _TABLE[kind](s, s["amplitude_v"], s[_PERIOD_KEY[kind]], dur - s["tail_s"])
     # the tail: 0 V until the end
     times += [times[-1], dur]
     values += [0.0, 0.0]
@@ -255,7 +277,7 @@ def check_experiment(exp: Experiment, config) -> None:
     from sim_backend.model import contact_motor_angle_rad
     dt = config.dt_s
     for k, v in exp.settings:
-        if k in ("step_s", "clock_s", "ramp_s") and v < 2 * dt - 1e-12:
+        if k in _PERIOD_KEY.values() and v < 2 * dt - 1e-12:
             raise ConfigError(f"profile {exp.name}: {k} {v:g} s is shorter than 2 loop periods at "
                               f"loop.rate_hz {config.loop.rate_hz:g}")
     c = config.controller

@@ -4,24 +4,27 @@ Where it runs, and why: the loop thread does the loop and nothing else. Every ti
 goes to the MCAP writer process; that process also hands each batch it receives (the same
 packed tick records) and each event to the **live-view process** (``LiveView``), one
 long-lived process per daemon, over a Unix datagram socket that it writes without ever
-waiting (``LiveForward``: a full socket buffer or an absent live view drops the batch and
-counts it). So the loop's only cost is the writer's, a stalled client stalls nobody, and the
-server survives log rotation (``ewbd serve`` starts a writer per file; each new writer sends to
-the same socket, the port never moves).
+waiting (``ewbd.mcaplog.live_forward.LiveForward``: a full socket buffer or an absent live
+view drops the batch and counts it). So the loop's only cost is the writer's, a stalled
+client stalls nobody, and the server survives log rotation (``ewbd serve`` starts a writer
+per file; each new writer sends to the same socket, the port never moves).
 
 The live-view process encodes the ticks with the writer's own encoder (``TickEncoder``: the
-same CDR bodies and ros2msg schemas as the file) and publishes them on the same topics, so
-the shipped layout (foxglove/ewbd-layout.json) works live unchanged. foxglove-sdk keeps a
-bounded backlog per client (``message_backlog_size``) and drops the oldest messages of a
-client that does not read; the loop never sees it.
+same CDR bodies and ros2msg schemas as the file) and publishes them on the same channels
+(``register_log_channels``: the file's list), so the shipped layout
+(foxglove/ewbd-layout.json) works live unchanged. foxglove-sdk keeps a bounded backlog per
+client (``message_backlog_size``) and drops the oldest messages of a client that does not
+read; the loop never sees it.
 
 Drops counted: batches and events the writer could not hand over (``live_dropped`` in the
 logger's statistics); the live process reports what it published and how many clients it
 served when it stops.
+
+Rule: this module takes only public names of ewbd.mcaplog; the datagram format is the sender's
+(ewbd/mcaplog/live_forward.py).
 """
 from __future__ import annotations
 
-import errno
 import json
 import os
 import select
@@ -34,10 +37,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ewbd.errors import EwbdError
+from ewbd.mcaplog.live_forward import KIND_EVENT, KIND_TICKS, MAX_DATAGRAM
 
-KIND_TICKS, KIND_EVENT = b"T", b"E"
-#: the largest datagram sent: whole ticks up to this many bytes (Unix datagrams must fit the buffer)
-MAX_DATAGRAM = 32 * 1024
 #: the live process's receive buffer: ~1 s of ticks at 1 kHz with the plant (202 B per tick)
 RECV_BUFFER_BYTES = 256 * 1024
 #: foxglove-sdk's per-client backlog (messages): ~0.25 s of the four tick topics at 1 kHz
@@ -49,45 +50,6 @@ class LiveViewError(EwbdError):
     """The live view cannot start (port in use, bad host)."""
 
     exit_code = 2
-
-
-class LiveForward:
-    """The writer process's side: each batch and event as datagrams, never waiting."""
-
-    def __init__(self, path: str | None):
-        self.path = path
-        self.sent = 0
-        self.dropped = 0
-        self._sock = None
-        if path:
-            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            self._sock.setblocking(False)
-
-    def _send(self, kind: bytes, payload: bytes | memoryview) -> None:
-        try:
-            self._sock.sendto(kind + bytes(payload), self.path)
-            self.sent += 1
-        except OSError as exc:  # full (EAGAIN/ENOBUFS), no live process (ENOENT/ECONNREFUSED), ...
-            if exc.errno not in (errno.EAGAIN, errno.ENOBUFS, errno.ENOENT, errno.ECONNREFUSED, errno.EMSGSIZE):
-                raise
-            self.dropped += 1
-
-    def ticks(self, blob: bytes | memoryview, tick_size: int) -> None:
-        if self._sock is None:
-            return
-        step = max(tick_size, MAX_DATAGRAM // tick_size * tick_size)
-        mv = memoryview(blob)
-        for off in range(0, len(mv), step):
-            self._send(KIND_TICKS, mv[off:off + step])
-
-    def event(self, payload: bytes) -> None:
-        if self._sock is not None:
-            self._send(KIND_EVENT, payload)
-
-    def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
 
 
 @dataclass
@@ -159,20 +121,17 @@ class LiveView:
 
 
 # ---------------------------------------------------------------------------- the live-view process
-def _serve(socket_path: str, host: str, port: int, with_plant: bool) -> int:
+def _foxglove_channel(ch):
+    """A log channel (ewbd.mcaplog.schemas.ChannelDecl) on foxglove-sdk's server."""
     import foxglove
+    return foxglove.Channel(ch.topic, message_encoding=ch.message_encoding,
+                            schema=foxglove.Schema(name=ch.schema_name, encoding=ch.schema_encoding,
+                                                   data=ch.schema_data))
 
-    from ewbd.mcaplog import _ring
-    from ewbd.mcaplog._proc import lower_priority
-    from ewbd.mcaplog._encode import TickEncoder
-    from ewbd.mcaplog.cdr import encode_log
-    from ewbd.mcaplog.records import TICK_SIZE
-    from ewbd.mcaplog.schemas import (EVENTS_TOPIC, LOG_SCHEMA, LOG_SCHEMA_NAME, MESSAGE_ENCODING, SCHEMA_ENCODING,
-                                      schema_bytes, topic_schema, topics_for)
 
-    # as the writer: a waking loop thread preempts us at once; a busy client costs the loop nothing
-    priority_note = lower_priority()
-    stats = LiveStats(url="")
+def _listen(socket_path: str, host: str, port: int, stats: LiveStats):
+    """The datagram socket bound and the WebSocket server started: (socket, server); raises if not."""
+    import foxglove
 
     class Listener(foxglove.ServerListener):
         def on_subscribe(self, client, channel) -> None:  # noqa: ARG002
@@ -180,49 +139,74 @@ def _serve(socket_path: str, host: str, port: int, with_plant: bool) -> int:
 
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER_BYTES)
+    sock.bind(socket_path)
+    server = foxglove.start_server(name="ewbd", host=host, port=port, server_listener=Listener(),
+                                   message_backlog_size=CLIENT_BACKLOG_MESSAGES)
+    return sock, server
+
+
+class _Publisher:
+    """The log's channels on the server (registered on construction) and what publishes the
+    datagrams on them: the ticks encoded by the writer's own encoder, the events as foxglove Log."""
+
+    def __init__(self, with_plant: bool):
+        from ewbd.mcaplog.encode import TickEncoder
+        from ewbd.mcaplog.schemas import register_log_channels
+
+        self.channels, self.events = register_log_channels(_foxglove_channel, with_plant)
+        self.encoder = TickEncoder([(i, spec) for i, (_ch, spec) in enumerate(self.channels)])
+
+    def run(self, sock: socket.socket, stats: LiveStats, stop: threading.Event) -> None:
+        """Until ``stop``: each datagram received, published."""
+        from ewbd.mcaplog.cdr import encode_log
+        from ewbd.mcaplog.records import TICK_SIZE
+        from ewbd.mcaplog.ring import unpack_event
+
+        encoder, k = self.encoder, len(self.channels)
+        sock.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                data = sock.recv(MAX_DATAGRAM + 16)
+            except socket.timeout:
+                continue
+            kind, payload = data[:1], data[1:]
+            if kind == KIND_TICKS and len(payload) % TICK_SIZE == 0 and payload:
+                enc = encoder.encode(payload)
+                log_t = enc.log_t
+                for i, body in enumerate(encoder.bodies(enc)):
+                    self.channels[i % k][0].log(body, log_time=int(log_t[i]))
+                stats.ticks_published += enc.n_ticks
+            elif kind == KIND_EVENT:
+                t, level, name, msg = unpack_event(payload)
+                self.events.log(encode_log(t, level, name, msg), log_time=t)
+                stats.events_published += 1
+
+
+def _serve(socket_path: str, host: str, port: int, with_plant: bool) -> int:
+    """The live-view process: listen (one JSON line to the parent: the port, or the error), publish
+    until the parent closes our stdin, then one JSON line of statistics."""
+    import foxglove  # noqa: F401  first: without foxglove-sdk the process fails here, before it listens
+
+    from ewbd.loop.realtime import lower_priority
+
+    # as the writer: a waking loop thread preempts us at once; a busy client costs the loop nothing
+    priority_note = lower_priority()
+    stats = LiveStats(url="")
     try:
-        sock.bind(socket_path)
-        server = foxglove.start_server(name="ewbd", host=host, port=port, server_listener=Listener(),
-                                       message_backlog_size=CLIENT_BACKLOG_MESSAGES)
+        sock, server = _listen(socket_path, host, port, stats)
     except Exception as exc:  # noqa: BLE001  one line to the parent
         print(json.dumps({"error": str(exc) or type(exc).__name__}), flush=True)
         return 2
-    specs = topics_for(with_plant)
-    channels = [foxglove.Channel(spec.topic, message_encoding=MESSAGE_ENCODING,
-                                 schema=foxglove.Schema(name=spec.schema_name, encoding=SCHEMA_ENCODING,
-                                                        data=schema_bytes(topic_schema(spec))))
-                for spec in specs]
-    events = foxglove.Channel(EVENTS_TOPIC, message_encoding=MESSAGE_ENCODING,
-                              schema=foxglove.Schema(name=LOG_SCHEMA_NAME, encoding=SCHEMA_ENCODING,
-                                                     data=schema_bytes(LOG_SCHEMA)))
-    encoder = TickEncoder(list(enumerate(specs)))
-    k = len(specs)
+    publisher = _Publisher(with_plant)
     stats.url = f"ws://{host}:{server.port}"
     print(json.dumps({"port": server.port, "url": stats.url, "priority": priority_note}), flush=True)
-
     stop = threading.Event()
 
     def watch_stdin() -> None:  # the parent closes our stdin to stop us (or dies)
         sys.stdin.read()
         stop.set()
     threading.Thread(target=watch_stdin, daemon=True).start()
-    sock.settimeout(0.2)
-    while not stop.is_set():
-        try:
-            data = sock.recv(MAX_DATAGRAM + 16)
-        except socket.timeout:
-            continue
-        kind, payload = data[:1], data[1:]
-        if kind == KIND_TICKS and len(payload) % TICK_SIZE == 0 and payload:
-            enc = encoder.encode(payload)
-            log_t = enc.log_t
-            for i, body in enumerate(encoder.bodies(enc)):
-                channels[i % k].log(body, log_time=int(log_t[i]))
-            stats.ticks_published += enc.n_ticks
-        elif kind == KIND_EVENT:
-            t, level, name, msg = _ring.unpack_event(payload)
-            events.log(encode_log(t, level, name, msg), log_time=t)
-            stats.events_published += 1
+    publisher.run(sock, stats, stop)
     server.stop()
     sock.close()
     print(json.dumps({"ticks_published": stats.ticks_published, "events_published": stats.events_published,

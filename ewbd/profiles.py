@@ -3,6 +3,9 @@
 A profile is a piecewise-linear function of time given by breakpoints; a repeated
 time is a jump (a step). Before the first point the first value holds, after the
 last the last value holds. ``duration_s`` is the profile's own length.
+
+This module knows force profiles only: a spec that may name an identification experiment
+is parsed by ``ewbd.programmes.parse_programme``, which sits above this and ewbd/experiments.py.
 """
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 from ewbd.errors import ProfileError
 from sim_backend.table import piecewise_linear
@@ -67,6 +71,30 @@ def programme(full_force_n: float = REFERENCE_FULL_FORCE_N) -> Profile:
     return Profile("programme", tuple(times), tuple(values))
 
 
+class ForceLimits(Protocol):
+    """The force bounds of a programme (the ``service:`` config section has them), read only."""
+
+    @property
+    def min_setpoint_n(self) -> float: ...
+
+    @property
+    def max_setpoint_n(self) -> float: ...
+
+
+def force_limit_error(force_n: float, limits: ForceLimits, what: str) -> str | None:
+    """The one-line error if ``force_n`` is outside [min_setpoint_n, max_setpoint_n], else None."""
+    lo, hi = float(limits.min_setpoint_n), float(limits.max_setpoint_n)
+    return None if lo <= force_n <= hi else f"{what} {force_n:g} N: outside [{lo:g}, {hi:g}] N"
+
+
+def check_profile_forces(prof: Profile, limits: ForceLimits) -> None:
+    """Every force of the profile within [min_setpoint_n, max_setpoint_n] (``ProfileError`` otherwise)."""
+    for x in (min(prof.values_n), max(prof.values_n)):
+        error = force_limit_error(x, limits, f"profile {prof.name}: force")
+        if error is not None:
+            raise ProfileError(error)
+
+
 _STEP = re.compile(r"^step:([-+0-9.eE]+)(?:@([-+0-9.eE]+))?$")
 
 
@@ -87,10 +115,8 @@ def table_from_data(data: object, name: str) -> Profile:
 
 
 def parse_profile(spec: str) -> Profile:
-    """``step:FORCE_N[@T_S]``, ``programme``, ``ident-*`` (ewbd/experiments.py), or the path of a YAML table."""
-    if spec.startswith("ident-"):
-        from ewbd.experiments import parse_experiment
-        return parse_experiment(spec)
+    """``step:FORCE_N[@T_S]``, ``programme``, or the path of a YAML table (a spec that may also
+    name an experiment: ``ewbd.programmes.parse_programme``)."""
     m = _STEP.match(spec.strip())
     if spec.startswith("step:"):
         try:

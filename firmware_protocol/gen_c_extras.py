@@ -53,7 +53,8 @@ def _protocol_h(proto: Protocol) -> str:
 
 
 def _vector_main_c(proto: Protocol) -> str:
-    up = DB_NAME.upper()
+    """vector_main.c: the header, one encoder function a frame, the counter check, main's dispatch."""
+    specs = sorted(proto.frames.values(), key=lambda s: s.frame_id)
     out = [
         "/* Generated from ewb.dbc by firmware_protocol/gen_c_extras.py -- do not edit.",
         " * Test-vector driver: see gen_c_extras.py for the stdin/stdout format. */",
@@ -67,60 +68,80 @@ def _vector_main_c(proto: Protocol) -> str:
         "#define MAX_TOKENS 64",
         "",
     ]
-    dispatch = []
-    for spec in sorted(proto.frames.values(), key=lambda s: s.frame_id):
-        ms = camel_to_snake_case(spec.name)
-        m_up = f"{up}_{ms.upper()}"
-        fn = f"vec_{ms}"
-        out += [
-            f"static int {fn}(char **tok, int ntok, unsigned counter, uint8_t *buf)",
-            "{",
-            f"    struct {DB_NAME}_{ms}_t msg;",
-            "    int i, n;",
-            f"    {DB_NAME}_{ms}_init(&msg);",
-            "    for (i = 0; i < ntok; i++) {",
-            "        char *eq = strchr(tok[i], '=');",
-            "        double v;",
-            "        if (eq == NULL) { return -1; }",
-            "        *eq = '\\0';",
-            "        v = strtod(eq + 1, NULL);",
-            "        if (0) {",
-        ]
-        for name in spec.user_signals:
-            ss = camel_to_snake_case(name)
-            out.append(f"        }} else if (strcmp(tok[i], \"{name}\") == 0) {{")
-            out.append(f"            msg.{ss} = {DB_NAME}_{ms}_{ss}_encode(v);")
-        out += [
-            "        } else {",
-            "            fprintf(stderr, \"unknown signal %s\\n\", tok[i]);",
-            "            return -1;",
-            "        }",
-            "    }",
-            f"    msg.{camel_to_snake_case(spec.counter_signal)} = (uint8_t)counter;",
-            f"    msg.{camel_to_snake_case(spec.crc_signal)} = 0u;",
-            f"    n = {DB_NAME}_{ms}_pack(buf, &msg, {m_up}_LENGTH);",
-            "    if (n < 0) { return n; }",
-            f"    ewb_e2e_protect(buf, (size_t)n, {m_up}_FRAME_ID, {m_up}_CRC_BYTE);",
-            "    return n;",
-            "}",
-            "",
-        ]
-        dispatch.append((spec.name, fn, f"{m_up}_FRAME_ID"))
-    out += [
-        "static void counters(char **tok, int ntok)",
+    for spec in specs:
+        out += _vector_frame_c(spec)
+    out += _COUNTERS_C
+    out += _main_c(specs)
+    return "\n".join(out)
+
+
+def _frame_names(spec) -> tuple[str, str, str]:
+    """(snake_case name, its upper-case macro prefix, the C function that encodes it)."""
+    ms = camel_to_snake_case(spec.name)
+    return ms, f"{DB_NAME.upper()}_{ms.upper()}", f"vec_{ms}"
+
+
+def _vector_frame_c(spec) -> list[str]:
+    """``vec_<frame>``: the frame's signals from NAME=VALUE tokens, packed, counter and CRC filled."""
+    ms, m_up, fn = _frame_names(spec)
+    out = [
+        f"static int {fn}(char **tok, int ntok, unsigned counter, uint8_t *buf)",
         "{",
-        "    ewb_e2e_counter_checker_t chk;",
-        "    static const char *names[] = {\"INITIAL\", \"OK\", \"REPEATED\", \"JUMP\"};",
-        "    int i;",
-        "    ewb_e2e_counter_init(&chk);",
+        f"    struct {DB_NAME}_{ms}_t msg;",
+        "    int i, n;",
+        f"    {DB_NAME}_{ms}_init(&msg);",
         "    for (i = 0; i < ntok; i++) {",
-        "        uint8_t lost = 0u;",
-        "        ewb_e2e_counter_status_t st = ewb_e2e_counter_check(&chk, (uint8_t)atoi(tok[i]), &lost);",
-        "        printf(\"%s%s:%u\", i ? \" \" : \"\", names[st], (unsigned)lost);",
+        "        char *eq = strchr(tok[i], '=');",
+        "        double v;",
+        "        if (eq == NULL) { return -1; }",
+        "        *eq = '\\0';",
+        "        v = strtod(eq + 1, NULL);",
+        "        if (0) {",
+    ]
+    for name in spec.user_signals:
+        ss = camel_to_snake_case(name)
+        out.append(f"        }} else if (strcmp(tok[i], \"{name}\") == 0) {{")
+        out.append(f"            msg.{ss} = {DB_NAME}_{ms}_{ss}_encode(v);")
+    out += [
+        "        } else {",
+        "            fprintf(stderr, \"unknown signal %s\\n\", tok[i]);",
+        "            return -1;",
+        "        }",
         "    }",
-        "    printf(\"\\n\");",
+        f"    msg.{camel_to_snake_case(spec.counter_signal)} = (uint8_t)counter;",
+        f"    msg.{camel_to_snake_case(spec.crc_signal)} = 0u;",
+        f"    n = {DB_NAME}_{ms}_pack(buf, &msg, {m_up}_LENGTH);",
+        "    if (n < 0) { return n; }",
+        f"    ewb_e2e_protect(buf, (size_t)n, {m_up}_FRAME_ID, {m_up}_CRC_BYTE);",
+        "    return n;",
         "}",
         "",
+    ]
+    return out
+
+
+#: ``COUNTERS c0 c1 ...``: the C counter checker's status and lost count per counter
+_COUNTERS_C = [
+    "static void counters(char **tok, int ntok)",
+    "{",
+    "    ewb_e2e_counter_checker_t chk;",
+    "    static const char *names[] = {\"INITIAL\", \"OK\", \"REPEATED\", \"JUMP\"};",
+    "    int i;",
+    "    ewb_e2e_counter_init(&chk);",
+    "    for (i = 0; i < ntok; i++) {",
+    "        uint8_t lost = 0u;",
+    "        ewb_e2e_counter_status_t st = ewb_e2e_counter_check(&chk, (uint8_t)atoi(tok[i]), &lost);",
+    "        printf(\"%s%s:%u\", i ? \" \" : \"\", names[st], (unsigned)lost);",
+    "    }",
+    "    printf(\"\\n\");",
+    "}",
+    "",
+]
+
+
+def _main_c(specs: list) -> list[str]:
+    """main: a line of stdin to its frame's ``vec_<frame>`` (by name) or to ``counters``."""
+    out = [
         "int main(void)",
         "{",
         "    char line[4096];",
@@ -136,9 +157,10 @@ def _vector_main_c(proto: Protocol) -> str:
         "        if (ntok < 2) { printf(\"ERROR\\n\"); continue; }",
         "        if (0) {",
     ]
-    for name, fn, fid in dispatch:
-        out.append(f"        }} else if (strcmp(tok[0], \"{name}\") == 0) {{")
-        out.append(f"            id = {fid}; n = {fn}(tok + 2, ntok - 2, (unsigned)atoi(tok[1]), buf);")
+    for spec in specs:
+        _ms, m_up, fn = _frame_names(spec)
+        out.append(f"        }} else if (strcmp(tok[0], \"{spec.name}\") == 0) {{")
+        out.append(f"            id = {m_up}_FRAME_ID; n = {fn}(tok + 2, ntok - 2, (unsigned)atoi(tok[1]), buf);")
     out += [
         "        }",
         "        if (n < 0) { printf(\"ERROR\\n\"); fflush(stdout); continue; }",
@@ -151,7 +173,7 @@ def _vector_main_c(proto: Protocol) -> str:
         "}",
         "",
     ]
-    return "\n".join(out)
+    return out
 
 
 def generate(out_dir: str | Path, dbc_path: str | Path | None = None) -> list[Path]:

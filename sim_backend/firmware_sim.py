@@ -135,36 +135,14 @@ class FirmwareSim:
 
     # --------------------------------------------------------------- receive
     def _handle(self, msg, now_s: float) -> None:
-        if msg.is_error_frame:
-            self.error_frames += 1
+        """One received frame: decoded and checked (``_decode``, ``_counter_ok``), then applied --
+        an E-stop whatever its counter (the safe direction), any other frame only with a good one."""
+        decoded = self._decode(msg)
+        if decoded is None:
             return
-        self.rx_frames += 1
-        name = None if (msg.is_extended_id or msg.is_remote_frame) else self._ids.get(msg.arbitration_id)
-        if name is None:
-            self.unknown_frames += 1
-            return
-        try:
-            frame = self.proto.decode(msg.arbitration_id, msg.data)
-        except CrcError:
-            self.crc_errors += 1
-            self._bad_frame("BadCrc")
-            return
-        except LengthError:
-            self.length_errors += 1
-            self._bad_frame("BadCrc")
-            return
+        name, frame = decoded
         sig = frame.signals
-        checker = self._checkers[name]
-        if name == "PC_DriverCmd":
-            if self.last_cmd_s is None or now_s - self.last_cmd_s > self.command_timeout_s:
-                checker.reset()
-        else:
-            last = self._last_event_s.get(name)
-            if last is None or now_s - last > EVENT_RESYNC_S:
-                checker.reset()
-            self._last_event_s[name] = now_s
-        res = checker.check(frame.counter)
-        counter_ok = checker.tolerated(res)
+        counter_ok = self._counter_ok(name, frame.counter, now_s)
         if name == "PC_EStop":
             if not counter_ok:
                 self.counter_errors += 1
@@ -177,24 +155,66 @@ class FirmwareSim:
             self._bad_frame("CounterError")
             return
         if name == "PC_DriverCmd":
-            self.commands += 1
-            self.last_cmd_s = now_s
-            self.voltage_cmd_v = sig["Cmd_Voltage"]
-            self.cmd_enable = bool(sig["Cmd_OutputEnable"])
-            self.cmd_mode = int(sig["Cmd_Mode"])
-            if self.faults:
-                self.state = DriverState.FAULT
-            elif self.cmd_enable:
-                self.state = DriverState.ARMED
-            else:
-                self.state = DriverState.DISARMED
+            self._command(sig, now_s)
         elif name == "PC_FaultReset" and sig["FltRst_Request"]:
-            self.fault_resets += 1
-            keep = self.bit["EStop"] if self.hw_estop_active else 0
-            self.faults &= keep
-            self.reported = 0
-            self.cmd_enable = False
-            self.state = DriverState.FAULT if self.faults else DriverState.DISARMED
+            self._fault_reset()
+
+    def _decode(self, msg) -> tuple[str, Any] | None:
+        """A frame for this node, decoded with its E2E CRC checked; None (counted) for an error
+        frame, a frame not for this node, or one with a bad CRC or length (a bad frame)."""
+        if msg.is_error_frame:
+            self.error_frames += 1
+            return None
+        self.rx_frames += 1
+        name = None if (msg.is_extended_id or msg.is_remote_frame) else self._ids.get(msg.arbitration_id)
+        if name is None:
+            self.unknown_frames += 1
+            return None
+        try:
+            return name, self.proto.decode(msg.arbitration_id, msg.data)
+        except CrcError:
+            self.crc_errors += 1
+        except LengthError:
+            self.length_errors += 1
+        self._bad_frame("BadCrc")
+        return None
+
+    def _counter_ok(self, name: str, counter: int, now_s: float) -> bool:
+        """The frame's alive counter checked, the checker resynchronised first after a gap (longer
+        than the command timeout for PC_DriverCmd, than EVENT_RESYNC_S for the event frames)."""
+        checker = self._checkers[name]
+        if name == "PC_DriverCmd":
+            if self.last_cmd_s is None or now_s - self.last_cmd_s > self.command_timeout_s:
+                checker.reset()
+        else:
+            last = self._last_event_s.get(name)
+            if last is None or now_s - last > EVENT_RESYNC_S:
+                checker.reset()
+            self._last_event_s[name] = now_s
+        return checker.tolerated(checker.check(counter))
+
+    def _command(self, sig: dict, now_s: float) -> None:
+        """A valid PC_DriverCmd: the command taken, the state it asks for (FAULT while one is latched)."""
+        self.commands += 1
+        self.last_cmd_s = now_s
+        self.voltage_cmd_v = sig["Cmd_Voltage"]
+        self.cmd_enable = bool(sig["Cmd_OutputEnable"])
+        self.cmd_mode = int(sig["Cmd_Mode"])
+        if self.faults:
+            self.state = DriverState.FAULT
+        elif self.cmd_enable:
+            self.state = DriverState.ARMED
+        else:
+            self.state = DriverState.DISARMED
+
+    def _fault_reset(self) -> None:
+        """PC_FaultReset: the faults whose cause is gone cleared (a held hardware E-stop stays)."""
+        self.fault_resets += 1
+        keep = self.bit["EStop"] if self.hw_estop_active else 0
+        self.faults &= keep
+        self.reported = 0
+        self.cmd_enable = False
+        self.state = DriverState.FAULT if self.faults else DriverState.DISARMED
 
     # ------------------------------------------------------------------ send
     def _send(self, name: str, signals: dict) -> None:

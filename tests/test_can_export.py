@@ -17,7 +17,8 @@ from pathlib import Path
 import can
 import pytest
 
-from ewbd.canlog import CAN_TOPIC, frames_of
+from ewbd.canlog import CAN_TOPIC
+from ewbd.tools.can_export import frames_of
 from ewbd.tools.report import load
 from tests.harness.fixtures import vcan_env  # noqa: F401  (fixture)
 from tests.test_vcan_e2e import RATE, TLM_TIMEOUT_S

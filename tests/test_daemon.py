@@ -14,10 +14,11 @@ import pytest
 from ewbd.config import load_config
 from ewbd.controller import PID
 from ewbd.drivers.model import ModelDriver
-from ewbd.engine import n_ticks, simulate
+from ewbd.engine import simulate
 from ewbd.loop.clock import Deadlines, SimulatedClock
 from ewbd.loop.cycle import ControlCycle
 from ewbd.mcaplog.records import FIELD_INDEX
+from ewbd.programmes import n_ticks
 from ewbd.loop.runner import LoopRunner, NullSink
 from ewbd.mcaplog.reader import read_log
 from ewbd.metrics import metrics_of_result

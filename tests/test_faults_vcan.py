@@ -33,41 +33,63 @@ timeout latched CmdTimeout, output off) and that the daemon only sends the safe 
 
 Timing bounds are generous (the guest has one CPU, slow system calls, stalls of tens
 of ms): the test judges function; the measured injection -> safe-state times are printed.
+The rate, the timeouts and the waits are this guest's (``_plan``: the nominal values below,
+scaled by the guest's measured speed, tests/harness/speed.py).
 """
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shlex
 import sys
 import textwrap
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from firmware_protocol import CrcError, get_protocol
 
 from tests.harness.fixtures import vcan_env  # noqa: F401  (fixture)
+from tests.harness.speed import GuestTiming
+from tests.test_vcan_e2e import e2e_timing
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
-RATE = 200
-# the guest overruns tens of times a second under load (40/s at 200 Hz measured on a busy
-# host): consecutive on-time ticks may never come there, so its runs arm without waiting
-# for them (loop.arm_after_ticks 0; the check itself: tests/test_operator_safety.py)
-ARM_AFTER_TICKS = 0
+# Nominal values (the reference guest), scaled by the guest's speed in ``_plan``; the rate, the
+# CAN timeouts and the arming gate (open: arm at once) are tests/test_vcan_e2e.py's e2e_timing.
 FORCE = 2000.0
 DURATION_S = 20.0             # --duration: a backstop only; the script stops the daemon (SIGTERM)
 INJECT_AFTER_ARMED_S = 1.0
 POST_S = 2.0                  # ... POST_S after the injection. Not a fixed --duration: the loop's first
                               # tick sometimes stalls ~2 s in the guest, which would eat the run's time
-NATIVE = os.environ.get("EWBD_VCAN_MODE") == "native"
-# as in tests/test_vcan_e2e.py: the UML guest stalls for tens of ms
-TLM_TIMEOUT_S = 0.05 if NATIVE else 0.25
-HB_TIMEOUT_S = 2 * TLM_TIMEOUT_S
-CMD_TIMEOUT_S = 0.25          # firmware's command watchdog
 MAX_DETECT_S = 1.0            # injection -> fault event / safe state on the bus (generous)
+ARM_WAIT_S = 30.0             # the script waits this long for the daemon to arm: python starts slowly there
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One scenario's rate, timeouts and waits on this guest."""
+
+    timing: GuestTiming
+    duration_s: float
+    inject_after_s: float
+    post_s: float
+    max_detect_s: float
+    arm_wait_s: float
+
+    @property
+    def rate(self) -> float:
+        return self.timing.rate_hz
+
+
+def _plan(vcan_env) -> Plan:  # noqa: F811
+    s = vcan_env.scaled
+    return Plan(e2e_timing(vcan_env), round(s(DURATION_S), 1), round(s(INJECT_AFTER_ARMED_S), 2),
+                round(s(POST_S), 2), s(MAX_DETECT_S), s(ARM_WAIT_S))
 
 PROTO = get_protocol()
 CMD_ID = PROTO.frame_id("PC_DriverCmd")
@@ -111,29 +133,28 @@ SCENARIOS = {
 }
 
 
-def _script(tmp: Path, inject: str) -> str:
+def _script(tmp: Path, inject: str, plan: Plan) -> str:
     fw = f"{PY} -m ewbd firmware-sim"
     run = f"{PY} -m ewbd run"
     return textwrap.dedent(f"""\
         cd {shlex.quote(str(tmp))}
         now() {{ date +%s.%N; }}
         candump -L vcan0 > bus.log 2> candump.err & CD=$!
-        {fw} --channel vcan0 --rate {RATE} --set can.command_timeout_s={CMD_TIMEOUT_S} 2> fw.err & FW=$!
-        {run} --backend vcan --rate {RATE} --set loop.arm_after_ticks={ARM_AFTER_TICKS} --profile step:{FORCE:g}@0.3 --duration {DURATION_S} --log run.mcap --json \\
-            --set can.telemetry_timeout_s={TLM_TIMEOUT_S} --set can.heartbeat_wait_s=20 \\
-            --set can.heartbeat_timeout_s={HB_TIMEOUT_S:g} > summary.json 2> daemon.err & D=$!
+        {fw} --channel vcan0 {plan.timing.firmware_args()} 2> fw.err & FW=$!
+        {run} --backend vcan {plan.timing.daemon_args()} --profile step:{FORCE:g}@0.3 --duration {plan.duration_s:g} \\
+            --log run.mcap --json > summary.json 2> daemon.err & D=$!
         ARMED=
-        for i in $(seq 1 600); do   # up to 30 s: python starts slowly in the guest
+        for i in $(seq 1 {math.ceil(plan.arm_wait_s / 0.05)}); do   # python starts slowly in the guest
             if grep -qE ' {CMD_ID:X}#..[13579BDF]' bus.log; then ARMED=$(now); break; fi
             kill -0 $D 2>/dev/null || break
             sleep 0.05
         done
         if [ -z "$ARMED" ]; then echo "never armed"; kill -TERM $D $FW $CD; wait; exit 3; fi
-        sleep {INJECT_AFTER_ARMED_S}
+        sleep {plan.inject_after_s:g}
         INJ=$(now)
         {textwrap.indent(inject, "        ").strip()}
         INJ_DONE=$(now)
-        sleep {POST_S}
+        sleep {plan.post_s:g}
         kill -TERM $D 2>/dev/null
         wait $D; RC=$?
         kill -TERM $FW 2>/dev/null; wait $FW; FWRC=$?
@@ -179,11 +200,12 @@ def _is_safe(frame) -> bool:
 def _run_scenario(vcan_env, tmp_path, name):  # noqa: F811
     inject, kinds = SCENARIOS[name]
     inject = inject.replace("{bad}", _bad_crc_frame())
-    cp = vcan_env.run_script(_script(tmp_path, inject), timeout_s=120, cwd=ROOT,
+    plan = _plan(vcan_env)
+    cp = vcan_env.run_script(_script(tmp_path, inject, plan), timeout_s=vcan_env.scaled(120), cwd=ROOT,
                              env={**os.environ, "PYTHONPATH": str(ROOT)})
     files = {n: (tmp_path / n).read_text() if (tmp_path / n).exists() else ""
              for n in ("fw.err", "daemon.err", "candump.err")}
-    diag = f"{name}: stdout {cp.stdout.strip()!r}\nstderr {cp.stderr.strip()[-1500:]!r}\n" + \
+    diag = f"{name} at {plan.rate:g} Hz: stdout {cp.stdout.strip()!r}\nstderr {cp.stderr.strip()[-1500:]!r}\n" + \
            "\n".join(f"{n}: {t.strip()[-1500:]}" for n, t in files.items())
     assert cp.returncode == 0 and (tmp_path / "times.json").exists(), diag
     times = json.loads((tmp_path / "times.json").read_text())
@@ -192,7 +214,7 @@ def _run_scenario(vcan_env, tmp_path, name):  # noqa: F811
     from ewbd.mcaplog.reader import read_log
     log = read_log(tmp_path / "run.mcap")
     bus = _bus(tmp_path / "bus.log")
-    return times, summary, log, bus, files, diag, kinds
+    return times, summary, log, bus, files, diag, kinds, plan
 
 
 def _fw_stats(fw_err: str) -> dict:
@@ -206,7 +228,8 @@ def _fw_stats(fw_err: str) -> dict:
     return out
 
 
-def _check_fault(name, times, summary, log, bus, files, diag, kinds):
+def _check_fault(name, times, summary, log, bus, files, diag, kinds, plan):
+    rate, max_detect_s = plan.rate, plan.max_detect_s
     inj = times["inject"]
     loop = summary["loop"]
     drv = summary.get("driver")  # driver counters, when the summary carries them
@@ -226,16 +249,16 @@ def _check_fault(name, times, summary, log, bus, files, diag, kinds):
     assert len(errs) == 1 and errs[0].name == "fault" and errs[0].message.startswith(kind), log.events
     t_event = errs[0].log_time_ns * 1e-9
     detect_s = t_event - inj
-    assert -0.005 <= detect_s <= MAX_DETECT_S, (detect_s, errs[0])
+    assert -0.005 <= detect_s <= max_detect_s, (detect_s, errs[0])
     # the log's commands after the fault event are 0 V (the loop's view)
     ctl = log["/ewb/control"]
-    after = ctl.log_time * 1e-9 > t_event + 1.5 / RATE
+    after = ctl.log_time * 1e-9 > t_event + 1.5 / rate
     assert after.any() or kind == "backend"
     assert (ctl["voltage_cmd_v"][after] == 0).all(), ctl["voltage_cmd_v"][after][:20]
     # ---- the bus
     cmds = [(t, f) for t, fid, f in bus if fid == CMD_ID and f not in (None, "crc")]
     driving = [f for t, f in cmds if times["armed"] - 0.5 < t < inj and f.signals["Cmd_OutputEnable"] == 1]
-    assert len(driving) >= 0.3 * RATE * INJECT_AFTER_ARMED_S, len(driving)  # it was driving the step
+    assert len(driving) >= 0.3 * rate * plan.inject_after_s, len(driving)  # it was driving the step
     assert max(abs(f.signals["Cmd_Voltage"]) for f in driving) > 0.5
     res = {"name": name, "kind": kind, "cause": loop["fault_cause"], "detect_ms": detect_s * 1e3, "driver": drv}
     if kind == "backend" or name == "interface_down":
@@ -243,19 +266,19 @@ def _check_fault(name, times, summary, log, bus, files, diag, kinds):
     safe = next((t for t, f in cmds if t >= inj and _is_safe(f)), None)
     assert safe is not None, [(t - inj, f.signals) for t, f in cmds if t >= inj][:10]
     res["safe_ms"] = (safe - inj) * 1e3
-    assert safe - inj <= MAX_DETECT_S, res
+    assert safe - inj <= max_detect_s, res
     later = [(t - inj, f.signals) for t, f in cmds if t >= safe and not _is_safe(f)]
     assert not later, later[:5]
     n_safe = sum(1 for t, f in cmds if t >= safe)
-    assert n_safe >= 0.3 * RATE * (POST_S - MAX_DETECT_S), n_safe  # it kept sending them, every tick
+    assert n_safe >= 0.3 * rate * (plan.post_s - max_detect_s), n_safe  # it kept sending them, every tick
     res["safe_cmds"] = n_safe
     return res
 
 
 @pytest.mark.parametrize("name", ["firmware_sigkill", "bad_crc", "replay"])
 def test_bus_fault_reaches_safe_state_on_the_bus(vcan_env, tmp_path, name):  # noqa: F811
-    times, summary, log, bus, files, diag, kinds = _run_scenario(vcan_env, tmp_path, name)
-    res = _check_fault(name, times, summary, log, bus, files, diag, kinds)
+    times, summary, log, bus, files, diag, kinds, plan = _run_scenario(vcan_env, tmp_path, name)
+    res = _check_fault(name, times, summary, log, bus, files, diag, kinds, plan)
     inj = times["inject"]
     tlm = [(t, f) for t, fid, f in bus if fid == TLM_ID and f not in (None, "crc")]
     drv = summary.get("driver") or {}
@@ -272,7 +295,7 @@ def test_bus_fault_reaches_safe_state_on_the_bus(vcan_env, tmp_path, name):  # n
             tlm = [(t, f) for t, f in tlm if f != replayed]
         # the firmware follows the daemon's safe state: its output reported off
         off = next((t for t, f in tlm if t >= inj + res["safe_ms"] * 1e-3 and f.signals["Tlm_OutputEnabled"] == 0), None)
-        assert off is not None and off - inj <= MAX_DETECT_S + 0.1, off
+        assert off is not None and off - inj <= plan.max_detect_s + 0.1, off
         res["fw_off_ms"] = (off - inj) * 1e3
         assert all(f.signals["Tlm_OutputEnabled"] == 0 for t, f in tlm if t > off)
         assert fw.get("faults", 0) == 0 and fw.get("crc_errors", 0) == 0, fw  # the PC's frames stayed valid
@@ -308,8 +331,8 @@ def test_interface_down_mid_run(vcan_env, tmp_path):  # noqa: F811
     commands, so its watchdog must latch CmdTimeout with the output off, visible on the bus once the
     interface is up."""
     name = "interface_down"
-    times, summary, log, bus, files, diag, kinds = _run_scenario(vcan_env, tmp_path, name)
-    res = _check_fault(name, times, summary, log, bus, files, diag, kinds)
+    times, summary, log, bus, files, diag, kinds, plan = _run_scenario(vcan_env, tmp_path, name)
+    res = _check_fault(name, times, summary, log, bus, files, diag, kinds, plan)
     inj = times["inject"]
     drv = summary.get("driver") or {}
     up = float((tmp_path / "up.txt").read_text())
@@ -338,7 +361,7 @@ def test_interface_down_mid_run(vcan_env, tmp_path):  # noqa: F811
           + (f"\n  driver counters: { {k: v for k, v in drv.items() if v} }" if drv else "")
           + (f"\n  firmware: {fw}" if fw else ""))
     if res["kind"] == "bus":
-        assert len(cmd2) >= 0.3 * RATE * 0.5, len(cmd2)  # still running: the safe state, every tick
+        assert len(cmd2) >= 0.3 * plan.rate * 0.5, len(cmd2)  # still running: the safe state, every tick
     # ---- the firmware side
     assert not fw_crashed, files["fw.err"]  # the firmware keeps running with the interface down
     assert times["firmware_rc"] == 0, (times, files["fw.err"])
@@ -349,15 +372,21 @@ def test_interface_down_mid_run(vcan_env, tmp_path):  # noqa: F811
 
 def test_flood_of_unknown_ids_no_fault(vcan_env, tmp_path):  # noqa: F811
     name = "unknown_id_flood"
-    times, summary, log, bus, files, diag, kinds = _run_scenario(vcan_env, tmp_path, name)
+    times, summary, log, bus, files, diag, kinds, plan = _run_scenario(vcan_env, tmp_path, name)
     inj = times["inject"]
     end = float((tmp_path / "flood_end.txt").read_text())
     loop = summary["loop"]
     flood = [t for t, fid, _ in bus if fid == FLOOD_ID]
     rate = len(flood) / max(1e-9, end - inj)
     drv = summary.get("driver") or {}
+    # the loop's own ticks (its log): through the flood, and in the (armed) second before it
+    ctl_t = log["/ewb/control"].log_time * 1e-9
+    before_s = min(1.0, plan.inject_after_s)
+    ran_during = int(np.count_nonzero((ctl_t >= inj) & (ctl_t <= end)))
+    ran_before = int(np.count_nonzero((ctl_t >= inj - before_s) & (ctl_t < inj)))
     print(f"\n[faults-vcan/{vcan_env.kind}] {name}: {len(flood)} frames of 0x{FLOOD_ID:X} in {end - inj:.2f} s "
-          f"({rate:.0f} frames/s, on the bus as candump saw it); daemon {times['daemon_rc']}, "
+          f"({rate:.0f} frames/s, on the bus as candump saw it); loop at {plan.rate:g} Hz ran {ran_during} ticks "
+          f"through it ({ran_during / max(1e-9, end - inj):.0f}/s; {ran_before / before_s:.0f}/s before); daemon {times['daemon_rc']}, "
           f"final state {loop['final_state']}, faults {summary['faults']}, overruns {loop['overruns']}, "
           f"skipped {loop['skipped_periods']}/{loop['ticks']}"
           + (f"\n  driver counters: { {k: v for k, v in drv.items() if v} }" if drv else ""))
@@ -366,10 +395,16 @@ def test_flood_of_unknown_ids_no_fault(vcan_env, tmp_path):  # noqa: F811
     assert not [e for e in log.events if e.level >= 4], log.events
     # the flood was real: thousands of frames/s (UML cannot reach 7,400/s with everything else running)
     assert len(flood) >= 1500, len(flood)
-    # control continued through the flood and the step was reached
+    # control continued through the flood and the step was reached: every tick the loop ran through
+    # it put its command on the bus, output on (the log's deadlines and the bus's kernel times bound
+    # the window a tick or two apart) ...
     cmds = [(t, f) for t, fid, f in bus if fid == CMD_ID and f not in (None, "crc")]
     during = [f for t, f in cmds if inj <= t <= end]
-    assert len(during) >= 0.3 * RATE * (end - inj) and all(f.signals["Cmd_OutputEnable"] == 1 for f in during)
+    assert len(during) >= 0.9 * ran_during - 2 and all(f.signals["Cmd_OutputEnable"] == 1 for f in during), (
+        len(during), ran_during)
+    # ... and the loop kept ticking through it: at least 0.3 of the rate it kept just before (the flood's
+    # frames take the guest's one CPU too; the host's load is the same for both)
+    assert ran_during / (end - inj) >= 0.3 * ran_before / before_s, (ran_during, ran_before)
     tel = log["/ewb/telemetry"]
     t = tel.log_time * 1e-9
     late = tel["force_n"][t > end + 0.3]

@@ -17,7 +17,9 @@ import pytest
 from ewbd.config import load_config
 from ewbd.drivers.base import DriverState
 from ewbd.errors import ConfigError, InterfaceError
-from ewbd.cli import add_firmware_sim_parser as add_parser, cmd_firmware_sim, run_firmware
+from ewbd.cli import add_firmware_sim_parser as add_parser, cmd_firmware_sim
+from ewbd.loop.clock import Deadlines, MonotonicClock
+from sim_backend.node import run_firmware
 from sim_backend.firmware_sim import FirmwareSim
 from firmware_protocol import get_protocol
 from sim_backend.plant import Plant
@@ -349,7 +351,7 @@ def test_run_for_a_duration_on_a_virtual_bus():
     ch = f"fwrun-{time.monotonic_ns()}"
     pc = Pc(ch)
     t0 = time.monotonic()
-    assert run_firmware(config(), ch, 200.0, 0.3, "virtual") == 0
+    assert run_firmware(config(), ch, 200.0, 0.3, "virtual", clock=MonotonicClock(), deadlines_from=Deadlines) == 0
     took = time.monotonic() - t0
     frames = pc.frames()
     n_tlm = sum(f.name == "DRV_Telemetry" for f in frames)

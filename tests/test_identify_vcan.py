@@ -6,8 +6,10 @@ vcan0 (``ewbd firmware-sim`` as the driver board, ``ewbd run --backend vcan``: t
 protocol's scaling of voltage, current, encoder and force, its quantization, and the bus's
 timing). ``ewbd identify`` on each must agree within their standard errors. The vcan
 harness is the project's (tests/harness/fixtures.py ``vcan_env``, a User-Mode-Linux guest
-where the kernel has no vcan, with the guest's raised timeouts and arm_after_ticks 20); in
-CI a missing vcan is a failure, not a skip.
+where the kernel has no vcan, with the guest's raised timeouts and an arming gate that waits for
+0.2 s of on-time ticks); in CI a missing vcan is a failure, not a skip. The rate and the timeouts
+are this guest's (``_timing``: the nominal values below scaled by its measured speed), and the
+model-backend run uses the same rate.
 """
 from __future__ import annotations
 
@@ -20,7 +22,9 @@ import textwrap
 from pathlib import Path
 
 from tests.harness.fixtures import vcan_env  # noqa: F401  (fixture)
+from tests.harness.speed import GuestTiming
 from tests.test_identify import CHANGED, TRUE
+from tests.test_vcan_e2e import tlm_timeout_s
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -29,7 +33,8 @@ PY = sys.executable
 #: command it has at that moment, so around each stall the applied voltage is only approximately
 #: reconstructible from the log. At 200 Hz (8 s) that cost J_m its identifiability (named not
 #: identifiable), and a 12 s run drifted into the travel limit (the safety layer's safe state);
-#: at 100 Hz the guest keeps up well enough.
+#: at 100 Hz the guest keeps up well enough. Nominal (the reference guest): a slower guest runs
+#: slower (``_timing``); the identification holds down to 50 Hz (measured on the model backend).
 RATE = 100
 PROFILE = "ident-prbs:amplitude_v=2,duration_s=10"
 #: what even a disturbed guest run pins down; the mechanical side (K_e, K_t, J_m, D_m) rests on the
@@ -38,7 +43,6 @@ PROFILE = "ident-prbs:amplitude_v=2,duration_s=10"
 MUST_ESTIMATE = ("plant.motor_resistance_ohm", "plant.motor_inductance_h")
 ALL_KEYS = ("plant.motor_resistance_ohm", "plant.motor_inductance_h", "plant.motor_back_emf_v_s_per_rad",
             "plant.motor_torque_constant_nm_per_a", "plant.motor_inertia_kg_m2", "plant.motor_friction_nm_s_per_rad")
-TLM_TIMEOUT_S = 0.05 if os.environ.get("EWBD_VCAN_MODE") == "native" else 0.25
 #: agreement: |vcan - model| within this many combined standard errors, sqrt(se_a^2 + se_b^2):
 #: two independent estimates differ by more than one combined standard error a third of the
 #: time, by more than two 5 % of the time
@@ -60,8 +64,12 @@ K_SE = 2.0
 #: periods after the previous one); a driver board keeps its rate, the guest's scheduler may not
 MAX_LATE_FRACTION = 0.15
 ATTEMPTS = 3
-#: the firmware's command watchdog: the guest's daemon stalls for up to ~0.3 s under load
+#: the firmware's command watchdog: the guest's daemon stalls for up to ~0.3 s under load (nominal)
 CMD_TIMEOUT_S = 0.5
+#: the arming gate: the experiment is open loop and starts at the arm, so a stall in its first steps
+#: (the log writer's start takes the guest's one CPU for ~1 s) holds one level long enough to drift;
+#: the loop must have been on time this long first
+ARM_ON_TIME_S = 0.2
 DAEMON_EXTRA = ("--set safety.plausibility_band_n=1e9 --set safety.min_travel_rad=-80 "
                 "--set safety.max_motor_speed_radps=1e4")
 
@@ -77,34 +85,39 @@ def _identify(path: Path) -> dict:
     return json.loads(cp.stdout)
 
 
-def _late_fraction(path: Path) -> float:
+def _timing(vcan_env) -> GuestTiming:  # noqa: F811
+    return vcan_env.timing(rate_hz=RATE, telemetry_timeout_s=tlm_timeout_s(vcan_env), command_timeout_s=CMD_TIMEOUT_S,
+                           arm_on_time_s=ARM_ON_TIME_S)
+
+
+def _late_fraction(path: Path, rate: float) -> float:
     """Share of the driver's steps (distinct telemetry samples) more than 1.5 periods after the
     previous one: how far the guest's scheduler kept the firmware-sim from its own rate."""
     import numpy as np
 
     from ewbd.mcaplog.reader import read_log
     t = np.unique(read_log(path)["/ewb/telemetry"].publish_time)
-    return float(np.mean(np.diff(t) * 1e-9 * RATE > 1.5)) if len(t) > 2 else 1.0
+    return float(np.mean(np.diff(t) * 1e-9 * rate > 1.5)) if len(t) > 2 else 1.0
 
 
-def _record_over_vcan(vcan_env, d: Path) -> tuple[bool, str]:
+def _record_over_vcan(vcan_env, d: Path, timing: GuestTiming) -> tuple[bool, str]:  # noqa: F811
     script = textwrap.dedent(f"""\
         cd {shlex.quote(str(d))}
-        {PY} -m ewbd firmware-sim --channel vcan0 --rate {RATE} --set can.command_timeout_s={CMD_TIMEOUT_S} {_sets()} 2> fw.err & FW=$!
-        {PY} -m ewbd run --backend vcan --rate {RATE} --set loop.arm_after_ticks=20 --profile {PROFILE} --log vcan.mcap \\
-            --json --set can.telemetry_timeout_s={TLM_TIMEOUT_S} --set can.heartbeat_wait_s=20 \\
-            --set can.heartbeat_timeout_s={TLM_TIMEOUT_S * 2:g} {DAEMON_EXTRA} {_sets()} > summary.json 2> daemon.err
+        {PY} -m ewbd firmware-sim --channel vcan0 {timing.firmware_args()} {_sets()} 2> fw.err & FW=$!
+        {PY} -m ewbd run --backend vcan {timing.daemon_args()} --profile {PROFILE} --log vcan.mcap \\
+            --json {DAEMON_EXTRA} {_sets()} > summary.json 2> daemon.err
         RC=$?
         kill -TERM $FW; wait $FW; FWRC=$?
         echo "daemon=$RC firmware=$FWRC"
         exit 0
     """)
-    cp = vcan_env.run_script(script, timeout_s=150, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    cp = vcan_env.run_script(script, timeout_s=vcan_env.scaled(150), cwd=ROOT,
+                             env={**os.environ, "PYTHONPATH": str(ROOT)})
     err = {n: (d / n).read_text() if (d / n).exists() else "" for n in ("fw.err", "daemon.err")}
     assert cp.returncode == 0, cp.stderr
     ok = "daemon=0 firmware=0" in cp.stdout
-    late = _late_fraction(d / "vcan.mcap") if (d / "vcan.mcap").exists() else 1.0
-    note = f"{vcan_env.last_run_s:.1f} s; {cp.stdout.strip()}; late driver steps {100 * late:.1f} %"
+    late = _late_fraction(d / "vcan.mcap", timing.rate_hz) if (d / "vcan.mcap").exists() else 1.0
+    note = f"{vcan_env.last_run_s:.1f} s at {timing.rate_hz:g} Hz; {cp.stdout.strip()}; late driver steps {100 * late:.1f} %"
     if not ok:
         note += f"; {err['daemon.err'].strip().splitlines()[-1:]}"
     return ok and late <= MAX_LATE_FRACTION, note
@@ -114,10 +127,11 @@ def test_identify_over_vcan_agrees_with_the_model_backend(vcan_env, tmp_path):  
     # a recording the guest's scheduler disturbed beyond what a driver board ever does (a fault of
     # the guest's timing, or too many late firmware steps) is recorded again, at most ATTEMPTS times
     notes = []
+    timing = _timing(vcan_env)
     for attempt in range(ATTEMPTS):
         d = tmp_path / f"attempt{attempt}"
         d.mkdir()
-        ok, note = _record_over_vcan(vcan_env, d)
+        ok, note = _record_over_vcan(vcan_env, d, timing)
         notes.append(note)
         print(f"\n[identify/{vcan_env.kind}] attempt {attempt + 1}: {note}")
         if ok:
@@ -125,7 +139,8 @@ def test_identify_over_vcan_agrees_with_the_model_backend(vcan_env, tmp_path):  
     assert ok, notes
     tmp_path = d
     # the same experiment on the model backend, in-process, at the same rate
-    sim = subprocess.run([PY, "-m", "ewbd", "run", "--fast", "--rate", str(RATE), "--profile", PROFILE,
+    sim = subprocess.run([PY, "-m", "ewbd", "run", "--fast", "--rate", f"{timing.rate_hz:g}", "--profile", PROFILE,
+                          "--set", f"can.command_timeout_s={timing.command_timeout_s}",
                           "--log", str(tmp_path / "sim.mcap"), *sum((["--set", s] for s in CHANGED), [])],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert sim.returncode == 0, sim.stderr

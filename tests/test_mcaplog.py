@@ -1,7 +1,6 @@
 """Tests of ewbd.mcaplog: MCAP round trip, drop accounting, failures, crash tolerance."""
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
@@ -67,7 +66,7 @@ def test_tick_fields_and_struct():
 
 
 @pytest.mark.parametrize("public_api_only", [False, True])
-def test_round_trip(tmp_path, public_api_only):
+def test_round_trip(tmp_path, monkeypatch, public_api_only):
     p = tmp_path / "run.mcap"
     n = 2345
     ticks = [make_tick(i) for i in range(n)]
@@ -76,7 +75,10 @@ def test_round_trip(tmp_path, public_api_only):
     ticks[8] = ticks[8][:9] + (float("inf"),) + ticks[8][10:]
     xw = TICK_FIELDS.index("x_w_m")
     ticks[9] = ticks[9][:xw] + (float("-inf"),) + ticks[9][xw + 1:]
-    lg = logger(p, _public_api_only=public_api_only, batch_ticks=64)
+    if public_api_only:
+        lg = faulty_logger(p, monkeypatch, {"public_api_only": True}, batch_ticks=64)
+    else:
+        lg = logger(p, batch_ticks=64)
     lg.start()
     assert lg.fast_path is (not public_api_only)
     for i, t in enumerate(ticks):
@@ -167,9 +169,9 @@ def test_without_plant(tmp_path):
 
 def faulty_logger(path, monkeypatch, faults: dict, **kw) -> McapLogger:
     """A logger whose writer process has ``faults`` injected (tests/writer_faults.py)."""
-    from tests.writer_faults import ENV
-    monkeypatch.setenv(ENV, json.dumps(faults))
-    return logger(path, writer_module="tests.writer_faults", **kw)
+    from tests.writer_faults import inject
+    inject(monkeypatch, faults)
+    return logger(path, **kw)
 
 
 def test_blocking_mode_drops_nothing_with_slow_writer(tmp_path, monkeypatch):

@@ -120,7 +120,7 @@ def test_reader_walks_records_that_break_the_pattern(tmp_path):
     writer's layout): the checked-period shortcut must not take any of them for a period."""
     from mcap.writer import CompressionType, Writer
 
-    from ewbd.mcaplog._encode import TickEncoder
+    from ewbd.mcaplog.encode import TickEncoder
     from ewbd.mcaplog.records import TICK_STRUCT
     from ewbd.mcaplog.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, topic_schema, topics_for
 

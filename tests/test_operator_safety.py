@@ -24,7 +24,7 @@ import yaml
 
 from ewbd.config import load_config
 from ewbd.controller import PID
-from ewbd.daemon import _EventPrinter
+from ewbd.runtime import EventPrinter
 from ewbd.drivers.model import ModelDriver
 from ewbd.loop.clock import SimulatedClock
 from ewbd.loop.cycle import ControlCycle
@@ -353,7 +353,7 @@ def test_the_exit_record_is_the_safe_state_command():
 def test_overrun_lines_are_summarized_once_per_second():
     q = __import__("queue").Queue()
     out = io.StringIO()
-    printer = _EventPrinter(q, out)
+    printer = EventPrinter(q, out)
     # 281 overruns over a minute of run time, and a state change among them
     times = np.sort(np.random.default_rng(1).uniform(0.0, 60.0, 281))
     for i, t in enumerate(times):

@@ -275,3 +275,12 @@ def test_a_restart_says_why_the_previous_instance_ended(tmp_path):
     assert "restarted after: watchdog (killed ABRT)" in err
     assert any(e.name == "service" and e.message == "restarted after: watchdog (killed ABRT)"
                for e in read_log(log).events)
+
+
+def test_every_command_has_exactly_one_handler():
+    """A command added to the protocol's COMMANDS without a handler in the service fails here."""
+    from ewbd.service.protocol import COMMANDS
+    from ewbd.service.serve import Service
+    assert not set(Service.IN_SERVER) & set(Service.IN_LOOP)
+    assert set(Service.IN_LOOP) == set(COMMANDS) - set(Service.IN_SERVER)
+    assert set(Service.IN_SERVER) <= set(COMMANDS)

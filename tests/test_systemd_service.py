@@ -4,21 +4,23 @@ installed as README "Installing on a bench PC" says, with the firmware-sim as it
 ONE boot runs the whole scenario (tests/harness/systemd/scenario-service.sh, ~75 s); the tests
 below each judge one part of it from the files the scenario wrote: `systemctl show` properties,
 `systemctl status`, the journal, the socket's mode and owner, the force, the bus (candump of
-can0 during the stop) and the MCAP files copied out of /var/log/ewbd.
+can0 during the stop) and the MCAP files copied out of /var/log/ewbd. The guest's rate, arming
+gate and CAN timeouts come from its measured speed (install.sh, tests/harness/speed.py).
 """
 from __future__ import annotations
 
 import json
 import re
+from datetime import datetime, timezone
+
 import cantools
 import pytest
 
 from firmware_protocol import DBC_PATH
 from tests.harness.fixtures import systemd_guest, unavailable  # noqa: F401  (fixture)
-from tests.harness.systemd import SystemdHarnessError, journal_lines
+from tests.harness.systemd import GuestTimeout, SystemdHarnessError, journal_lines
 
 FORCE_N = 2000.0
-GUEST_RATE_HZ = 100  # loop.rate_hz of tests/harness/systemd/ewbd-guest.yaml
 FORCE_DEL_N = 1000.0
 TIMEOUT_STOP_S = 15.0  # TimeoutStopSec= of systemd/ewbd.service
 
@@ -27,6 +29,8 @@ TIMEOUT_STOP_S = 15.0  # TimeoutStopSec= of systemd/ewbd.service
 def run(systemd_guest, tmp_path_factory):  # noqa: F811
     try:
         result = systemd_guest.run("service", tmp_path_factory.mktemp("sd-service"))
+    except GuestTimeout as exc:  # it booted: a scenario that did not end is a failure, never a skip
+        pytest.fail(str(exc), pytrace=False)
     except SystemdHarnessError as exc:
         unavailable(str(exc))
     print(f"[systemd] service scenario: {result.wall_s:.1f} s wall, guest phases {result.times}")
@@ -53,6 +57,15 @@ def test_installed_as_the_readme_says(run):
     assert fw["ActiveState"] == "active" and fw["DynamicUser"] == "yes"
 
 
+def _loop_started_ns(run, logs_dir: str) -> int:
+    """The first instance's loop start (its first tick's deadline), from the oldest MCAP of a copy of
+    /var/log/ewbd (tests/harness/systemd/last_control.py), ns since the epoch."""
+    rows = [json.loads(line) for line in run.text(f"{logs_dir}/control.json").splitlines()]
+    started = [r for r in sorted(rows, key=lambda r: r["file"]) if r.get("loop_started_ns") is not None]
+    assert started, rows
+    return int(started[0]["loop_started_ns"])
+
+
 def test_active_only_after_ready(run):
     assert run.rc("start-time") == 0, run.text("start-time")
     states = [line.split()[1] for line in run.text("states-during-start").splitlines() if len(line.split()) == 2]
@@ -66,14 +79,23 @@ def test_active_only_after_ready(run):
     started = journal_lines(journal, r"systemd\[1\]: Started ewbd\.service")
     loop = journal_lines(journal, rf"ewbd\[{show['MainPID']}\]: .*loop started")
     assert started and loop, journal
-    assert loop[0][0] <= started[0][0], (loop[0], started[0])  # the loop ticked before systemd said active
+    # the loop ticked before systemd said active: systemd's own record of entering "active" (to the
+    # microsecond) against the loop's first tick as the MCAP holds it, both on the guest's realtime
+    # clock (the journal's order of the two lines is no proof: the loop's line is printed by another
+    # thread, and once came 42 ms after systemd's)
+    stamp = run.props("active-enter")["ActiveEnterTimestamp"]
+    active_ns = round(datetime.strptime(stamp, "%a %Y-%m-%d %H:%M:%S.%f UTC").replace(tzinfo=timezone.utc)
+                      .timestamp() * 1e6) * 1000
+    first_tick_ns = _loop_started_ns(run, "logs-stop")
+    assert first_tick_ns <= active_ns, (first_tick_ns, stamp, (active_ns - first_tick_ns) * 1e-6)
     assert int(show["ActiveEnterTimestampMonotonic"]) > int(show["ExecMainStartTimestampMonotonic"])
 
 
 def test_status_line_in_systemctl_status(run):
-    assert re.search(rf'Status: "disarmed; {GUEST_RATE_HZ} Hz; tick \d+; overruns \d+; setpoint 0 N; log ewbd-\S+\.mcap"',
+    rate_hz = run.speed_edit()["loop"]["rate_hz"]  # this guest's (tests/harness/speed.py)
+    assert re.search(rf'Status: "disarmed; {rate_hz:g} Hz; tick \d+; overruns \d+; setpoint 0 N; log ewbd-\S+\.mcap"',
                      run.text("status-after-start")), run.text("status-after-start")
-    assert re.search(rf'Status: "armed; {GUEST_RATE_HZ} Hz; tick \d+; overruns \d+; setpoint 2000 N; log ewbd-\S+\.mcap"',
+    assert re.search(rf'Status: "armed; {rate_hz:g} Hz; tick \d+; overruns \d+; setpoint 2000 N; log ewbd-\S+\.mcap"',
                      run.text("status-armed")), run.text("status-armed")
 
 

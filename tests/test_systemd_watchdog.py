@@ -16,7 +16,7 @@ import json
 import pytest
 
 from tests.harness.fixtures import systemd_guest, unavailable  # noqa: F401  (fixture)
-from tests.harness.systemd import SystemdHarnessError, journal_lines
+from tests.harness.systemd import GuestTimeout, SystemdHarnessError, journal_lines
 
 START_LIMIT_BURST = 5  # StartLimitBurst= of systemd/ewbd.service
 
@@ -25,6 +25,8 @@ START_LIMIT_BURST = 5  # StartLimitBurst= of systemd/ewbd.service
 def run(systemd_guest, tmp_path_factory):  # noqa: F811
     try:
         result = systemd_guest.run("watchdog", tmp_path_factory.mktemp("sd-watchdog"), timeout_s=300)
+    except GuestTimeout as exc:  # it booted: a scenario that did not end is a failure, never a skip
+        pytest.fail(str(exc), pytrace=False)
     except SystemdHarnessError as exc:
         unavailable(str(exc))
     print(f"[systemd] watchdog scenario: {result.wall_s:.1f} s wall, guest phases {result.times}")

@@ -13,7 +13,9 @@ candump and decoded with the DBC by cantools agrees with the MCAP log:
 * the PC_DriverCmd frames on the bus carry /ewb/control's ``command_alive_counter`` and
   ``voltage_cmd_v`` of every tick, in order, to 0.5 mV (one command per tick).
 
-Timing bounds are generous: the guest has one CPU and slow system calls.
+Timing bounds are generous: the guest has one CPU and slow system calls. The rate, the run's
+length and the timeouts are this guest's (``vcan_env.timing``, tests/harness/speed.py): the nominal
+values below hold on the reference guest and are scaled by the guest's measured speed.
 """
 from __future__ import annotations
 
@@ -25,24 +27,42 @@ from pathlib import Path
 
 import cantools
 import numpy as np
-import pytest
 
 from firmware_protocol import DBC_PATH
 
 from tests.harness.fixtures import vcan_env  # noqa: F401  (fixture)
+from tests.harness.speed import GuestTiming
+from tests.harness.vcan import VcanEnvironment
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
+#: nominal (the reference guest): a run takes ``vcan_env.rate_hz_for(RATE)``
 RATE = 200
-# the guest overruns tens of times a second under load (40/s at 200 Hz measured on a busy
-# host): consecutive on-time ticks may never come there, so its runs arm without waiting
-# for them (loop.arm_after_ticks 0; the check itself: tests/test_operator_safety.py)
-ARM_AFTER_TICKS = 0
 FORCE = 2000.0
+DURATION_S = 3.0  # nominal: scaled by the guest's speed (a slower loop's integrator settles slower)
 # The brief's 0.05 s is too tight for the UML guest: one CPU shared by the daemon, its
 # MCAP writer process, the firmware simulator and candump; stalls of 75-90 ms were
 # measured there (telemetry age p50 4 ms, p99 9 ms, max 88 ms). Natively 0.05 s holds.
-TLM_TIMEOUT_S = 0.05 if __import__("os").environ.get("EWBD_VCAN_MODE") == "native" else 0.25
+# Nominal values, scaled by the guest's speed (``e2e_timing``).
+NATIVE_TLM_TIMEOUT_S, GUEST_TLM_TIMEOUT_S = 0.05, 0.25
+CMD_TIMEOUT_S = 0.25
+#: unscaled, for a test that does not take the guest's timing (tests/test_can_export.py)
+TLM_TIMEOUT_S = NATIVE_TLM_TIMEOUT_S if __import__("os").environ.get("EWBD_VCAN_MODE") == "native" else GUEST_TLM_TIMEOUT_S
+
+
+def tlm_timeout_s(vcan_env: VcanEnvironment) -> float:
+    """The nominal telemetry timeout where the runs go: natively the brief's, in a guest raised."""
+    return NATIVE_TLM_TIMEOUT_S if vcan_env.kind == "native" else GUEST_TLM_TIMEOUT_S
+
+
+def e2e_timing(vcan_env: VcanEnvironment) -> GuestTiming:
+    """This guest's rate and timeouts for a closed-loop step run (also tests/test_replay_vcan.py's).
+    The gate is open (arm at once): the guest overruns tens of times a second under load (40/s at
+    200 Hz on a busy host), so the on-time stretch the rig's gate asks for may never come there, and
+    these runs judge the protocol and the control however the loop kept its time (the gate itself:
+    tests/test_operator_safety.py)."""
+    return vcan_env.timing(rate_hz=RATE, telemetry_timeout_s=tlm_timeout_s(vcan_env), command_timeout_s=CMD_TIMEOUT_S,
+                           arm_on_time_s=None)
 
 
 def _launchers() -> tuple[str, str, list[str]]:
@@ -69,22 +89,24 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
     fw, run, notes = _launchers()
     for n in notes:
         print(f"\n[e2e] note: {n}")
+    timing = e2e_timing(vcan_env)
+    rate, duration = timing.rate_hz, round(vcan_env.scaled(DURATION_S), 1)
     script = textwrap.dedent(f"""\
         cd {shlex.quote(str(tmp_path))}
         candump -L vcan0 > bus.log 2> candump.err & CD=$!
-        {fw} --channel vcan0 --rate {RATE} --set can.command_timeout_s=0.25 2> fw.err & FW=$!
-        {run} --backend vcan --rate {RATE} --set loop.arm_after_ticks={ARM_AFTER_TICKS} --profile step:{FORCE:g}@0.3 --duration 3 --log run.mcap --json \\
-            --set can.telemetry_timeout_s={TLM_TIMEOUT_S} --set can.heartbeat_wait_s=20 --set can.heartbeat_timeout_s={TLM_TIMEOUT_S * 2:g} > summary.json 2> daemon.err
+        {fw} --channel vcan0 {timing.firmware_args()} 2> fw.err & FW=$!
+        {run} --backend vcan {timing.daemon_args()} --profile step:{FORCE:g}@0.3 --duration {duration:g} \\
+            --log run.mcap --json > summary.json 2> daemon.err
         RC=$?
         kill -TERM $FW; wait $FW; FWRC=$?
         sleep 0.2; kill -INT $CD; wait $CD
         echo "daemon=$RC firmware=$FWRC"
         exit 0
     """)
-    cp = vcan_env.run_script(script, timeout_s=90, cwd=ROOT, env={**__import__("os").environ,
+    cp = vcan_env.run_script(script, timeout_s=vcan_env.scaled(90), cwd=ROOT, env={**__import__("os").environ,
                                                                    "PYTHONPATH": str(ROOT)})
     err = {n: (tmp_path / n).read_text() if (tmp_path / n).exists() else "" for n in ("fw.err", "daemon.err")}
-    print(f"\n[e2e/{vcan_env.kind}] {vcan_env.last_run_s:.1f} s; {cp.stdout.strip()}\n"
+    print(f"\n[e2e/{vcan_env.kind}] {vcan_env.last_run_s:.1f} s at {rate:g} Hz for {duration:g} s; {cp.stdout.strip()}\n"
           f"firmware: {err['fw.err'].strip()}\ndaemon: {err['daemon.err'].strip()}")
     assert cp.returncode == 0, cp.stderr
     assert "daemon=0 firmware=0" in cp.stdout, (cp.stdout, err)
@@ -96,7 +118,7 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
     log = read_log(tmp_path / "run.mcap")
     assert not log.truncated
     tel, ctl = log["/ewb/telemetry"], log["/ewb/control"]
-    assert len(tel) > 0.3 * 3 * RATE, len(tel)
+    assert len(tel) > 0.3 * duration * rate, len(tel)
     f = tel["force_n"]
     t = (tel.log_time - tel.log_time[0]) * 1e-9
 
@@ -104,7 +126,7 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
     db = cantools.database.load_file(str(DBC_PATH))
     bus = _candump(tmp_path / "bus.log", db)
     tlm, cmd = bus.get("DRV_Telemetry", []), bus.get("PC_DriverCmd", [])
-    assert len(tlm) > 0.8 * 3 * RATE and len(cmd) >= len(ctl)
+    assert len(tlm) > 0.8 * duration * rate and len(cmd) >= len(ctl)
     # telemetry, matched by alive counter: each distinct sample (by publish time) to the bus
     # frame with the same Tlm_Counter among the frames of the nearest few periods (the counter
     # wraps every 16 frames; the kernel timestamp only narrows the window)
@@ -115,7 +137,7 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
     distinct = np.flatnonzero(np.diff(pub, prepend=pub[0] - 1) != 0)
     matched = 0
     for i in distinct:
-        near = np.flatnonzero((np.abs(bus_t - pub[i] * 1e-9) < 6.0 / RATE) & (bus_ctr == ctr[i]))
+        near = np.flatnonzero((np.abs(bus_t - pub[i] * 1e-9) < 6.0 / rate) & (bus_ctr == ctr[i]))
         if near.size != 1:
             continue
         sig = tlm[int(near[0])][1]
@@ -145,8 +167,9 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
     assert ctl["voltage_cmd_v"][-1] == 0 and not ctl["output_enabled"][-1]
     assert int(ctl["command_alive_counter"][-1]) in [s["Cmd_Counter"] for _, s in tail]
     # ---- the loop reached the step within 2 % (checked last: the protocol checks above
-    # hold however slow the guest is; control quality needs the loop to keep its rate)
-    late = f[t > 2.7]
+    # hold however slow the guest is; control quality needs the loop to keep its rate, which is
+    # why the rate is this guest's and the run longer on a slower one)
+    late = f[t > duration - 0.3]
     ok = late.size > 0 and bool(np.all(np.abs(late - FORCE) <= 0.02 * FORCE))
     apply = [s for s in summary.get("steps", []) if s["direction"] == "apply"]
     loop = summary["loop"]
@@ -155,9 +178,8 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
           f"{len(cmd)} commands on the bus (offset {best}), final force {f[-1]:.1f} N; "
           f"loop skipped {skipped:.0%} of its periods (overruns {loop['overruns']}, read p50 {loop['read_us_p50']:.0f} us); "
           f"step metrics {apply}")
-    if not ok and skipped > 0.10:
-        pytest.xfail(f"guest overloaded (loop skipped {skipped:.0%} of its periods): force over the last 0.3 s "
-                     f"{late.min():.0f}..{late.max():.0f} N, not within 2 % of {FORCE:g} N")
-    assert ok, (late.min(), late.max(), apply)
+    assert ok, (f"force over the last 0.3 s {late.min() if late.size else np.nan:.0f}.."
+                f"{late.max() if late.size else np.nan:.0f} N, not within 2 % of {FORCE:g} N; "
+                f"the loop skipped {skipped:.0%} of its periods at {rate:g} Hz", apply)
     for st in apply:  # the metrics `ewbd report` computes (2 % band), when the CLI attached them
         assert abs(st["steady_state_error_n"]) <= 0.02 * FORCE, st

@@ -1,13 +1,14 @@
 """Clocks for the fixed-rate loop: the monotonic clock, and a simulated one for --fast and tests.
 
-Both give ``now()`` in seconds and ``sleep_until(t)`` to an absolute time, so the loop
-computes absolute deadlines and never sleeps a fixed period.
+Every clock is a ``Clock``: ``now()`` in seconds and ``sleep_until(t)`` to an absolute time, so
+the loop computes absolute deadlines and never sleeps a fixed period.
 """
 from __future__ import annotations
 
 import os
 import threading
 import time
+from typing import Protocol
 
 
 #: how long before a deadline the loop stops sleeping and spins on the clock.  The kernel wakes
@@ -19,7 +20,24 @@ SPIN_MARGIN_S = 100e-6
 _REALTIME_POLICIES = (os.SCHED_FIFO, os.SCHED_RR)
 
 
-class MonotonicClock:
+class Clock(Protocol):
+    """What the loop (ewbd/loop/runner.py) and its summary read of a clock."""
+
+    #: time moves only when the loop sleeps (--fast, tests): the loop is on time by construction
+    simulated: bool
+    #: CPU time the waits spent spinning, in all (0 for a clock that never spins)
+    spin_s: float
+
+    def now(self) -> float:
+        """The loop's time, in seconds."""
+        ...
+
+    def sleep_until(self, t_s: float) -> None:
+        """Return at ``t_s`` (absolute, on ``now``'s scale) or, if it has passed, at once."""
+        ...
+
+
+class MonotonicClock(Clock):
     """Real time. ``sleep_until`` is a hybrid wait: sleep to ``spin_margin_s`` before the deadline,
     then spin on the clock -- in a real-time thread (SCHED_FIFO/RR) only, unless
     ``spin_at_sched_other``.  Under the fair scheduler a spin is CPU time the scheduler charges
@@ -61,7 +79,7 @@ class MonotonicClock:
             self.spin_s += now - spin_start
 
 
-class SimulatedClock:
+class SimulatedClock(Clock):
     """Time moves only when the loop sleeps: as fast as possible, deterministic."""
 
     simulated = True

@@ -1,4 +1,6 @@
-"""Real-time settings for the loop thread: each applied, or reported with why not."""
+"""Real-time settings: the loop thread's and its process's, and the lower priority of the helper
+processes that must never compete with it (the MCAP writer, the live view). Rule: each setting is
+applied, or reported with why not; none raises."""
 from __future__ import annotations
 
 import ctypes
@@ -96,6 +98,25 @@ def apply_process_settings(rt) -> list[str]:
                 else os.strerror(err)
             warnings.append(f"realtime: mlockall not applied: {why}")
     return warnings
+
+
+#: the helper processes' nice value: a CFS weight ~1/10 of the loop's; see lower_priority
+HELPER_NICE = 10
+
+
+def lower_priority() -> str | None:
+    """The calling process never competes with the loop: nice HELPER_NICE (any user may lower its own).
+
+    At SCHED_OTHER a waking loop thread then preempts the helper at once, and at equal demand
+    the helper gets about a tenth of the CPU the loop gets -- far more than the writer needs
+    (under 1 % of a core at 1 kHz).  Not SCHED_IDLE: on a machine busy with other work an
+    idle-class writer can starve for seconds, its ring fills and ticks are dropped, and no chunk
+    is flushed (a killed run would lose more than its last 0.5 s).  Returns why not, if not applied."""
+    try:
+        os.nice(max(0, HELPER_NICE - os.nice(0)))
+        return None
+    except OSError as exc:
+        return f"nice {HELPER_NICE} not applied ({exc})"
 
 
 class GcGuard:

@@ -2,7 +2,9 @@
 
 The loop thread does the loop and nothing else: the logger (a writer process behind a
 bounded queue) and the live status (a size-1 queue read by another thread) never make
-it wait, except in --fast where the logger may, so that nothing is dropped.
+it wait, except in --fast where the logger may, so that nothing is dropped. Each phase of
+the tick is one method (docs/architecture.md, "The tick"); the tick record is built by name
+(``TICK_SOURCES``).
 """
 from __future__ import annotations
 
@@ -16,15 +18,17 @@ from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from ewbd.drivers.base import DriverHealth, TelemetrySample
 from ewbd.events import Level
-from ewbd.loop.clock import Deadlines
+from ewbd.loop.clock import Clock, Deadlines
 from ewbd.loop.cycle import ControlCycle
 from ewbd.loop.scheduling import Scheduling
 from ewbd.loop.setpoint import Programme, SetpointSource
 from ewbd.loop.sink import LogSink, NullSink
-from ewbd.mcaplog.records import LOOP_STATE_CODES
+from ewbd.mcaplog.records import LOOP_STATE_CODES, tick_builder
 from ewbd.profiles import Profile
 from ewbd.safety import LoopState, Safety
+from sim_backend.plant import PlantState
 
 NAN = float("nan")
 EVENTS_KEPT = 1000
@@ -35,7 +39,51 @@ _STATS_CAPACITY = 1 << 20  # per-tick timing kept for percentiles (about 17 min 
 # /ewb/events levels (foxglove.Log), under the names the loop's callers import
 DEBUG, INFO, WARNING, ERROR, FATAL = Level
 
+#: The tick record by name: what fills each field of ``TICK_FIELDS`` (ewbd/mcaplog/records.py), an
+#: expression over ``LoopRunner._log_tick``'s arguments (``runner`` is the runner) and the names of
+#: ``_TICK_PRELUDE``. ``tick_builder`` refuses a field without a source, at import.
+TICK_SOURCES: dict[str, str] = {
+    "tick": "k",
+    "log_time_ns": "t_ns",
+    "sample_time_ns": "runner.epoch_offset_ns + round(s.time_s * 1e9)",
+    "current_a": "s.current_a",
+    "encoder_counts": "s.encoder_counts",
+    "encoder_angle_rad": "s.encoder_angle_rad",
+    "force_n": "s.force_n",
+    "setpoint_n": "r",
+    "error_n": "r - s.force_n",
+    "voltage_cmd_v": "u",
+    "p_term_v": "pid.p_term_v if armed else 0.0",
+    "i_term_v": "pid.i_term_v if armed else 0.0",
+    "d_term_v": "pid.d_term_v if armed else 0.0",
+    "saturated": "pid.saturated and armed",
+    "lateness_us": "late_us",
+    "compute_us": "compute_us",
+    "overruns": "overruns",
+    "telemetry_alive_counter": "alive[0]",
+    "command_alive_counter": "alive[1]",
+    "driver_state": "int(s.driver_state)",
+    "fault_bits": "s.fault_bits",
+    "motor_speed_radps": "runner._encoder_speed(s)",
+    "loop_state": "_STATE_CODE[runner.safety.state]",
+    "output_enabled": "armed",
+    "mu_estimate": "NAN if runner.scheduling is None else runner.scheduling.mu_estimate",
+    # the true plant state (the model backend), by PlantState's names; NaN without one
+    **{name: f"x[{i}]" for i, name in enumerate(PlantState._fields)},
+}
+_TICK_PRELUDE = {  # computed once per record, before the fields
+    "pid": "runner.pid",
+    "r": "runner.cycle.setpoint_n",
+    "alive": "runner.driver.alive_counters()",  # (telemetry, command)
+    "x": "(runner.driver.plant_state() if runner.with_plant else None) or _NO_PLANT",
+}
+_tick_record = tick_builder(TICK_SOURCES, args=("runner", "k", "t_ns", "s", "u", "armed", "late_us", "compute_us",
+                                                "overruns"), prelude=_TICK_PRELUDE,
+                            namespace={"NAN": NAN, "_NO_PLANT": _NO_PLANT, "_STATE_CODE": _STATE_CODE})
 
+
+class _EndOfRun(Exception):
+    """A phase of the tick ended the run (the backend or the log writer failed); its fault is latched."""
 
 
 @dataclass
@@ -59,26 +107,39 @@ class LoopReport:
     event_lines_dropped: int = 0
 
 
-class _Ring:
-    """Fixed-capacity float ring (percentiles over the newest samples, no growth)."""
+class _TickTimes:
+    """Each tick's timing in us, kept for percentiles: fixed-capacity float rings over the newest
+    ticks (no growth), one per figure, filled by one call per tick; and the run's worst lateness."""
 
-    __slots__ = ("data", "i", "n")
+    __slots__ = ("lateness", "compute", "read", "update", "write", "i", "n", "max_lateness_us")
 
     def __init__(self, capacity: int):
-        self.data = array("f", bytes(4 * capacity))
+        self.lateness, self.compute, self.read, self.update, self.write = (
+            array("f", bytes(4 * capacity)) for _ in range(5))
         self.i = 0
         self.n = capacity
+        self.max_lateness_us = 0.0  # of the current run
 
-    def add(self, v: float) -> None:
-        self.data[self.i % self.n] = v
+    def add(self, lateness_us: float, compute_us: float, read_us: float, update_us: float, write_us: float) -> None:
+        j = self.i % self.n
+        self.lateness[j] = lateness_us
+        self.compute[j] = compute_us
+        self.read[j] = read_us
+        self.update[j] = update_us
+        self.write[j] = write_us
         self.i += 1
+        if lateness_us > self.max_lateness_us:
+            self.max_lateness_us = lateness_us
 
-    def values(self) -> array:
-        return self.data[: min(self.i, self.n)]
+    def values(self) -> tuple[array, array, array, array, array]:
+        """(lateness, compute, read, update, write), the newest ``n`` ticks."""
+        m = min(self.i, self.n)
+        return self.lateness[:m], self.compute[:m], self.read[:m], self.update[:m], self.write[:m]
 
 
 class LoopRunner:
-    """The fixed-rate loop. Each tick: read -> supervise -> update -> write -> record.
+    """The fixed-rate loop. Each tick: urgent flags -> requests -> read -> supervise -> update ->
+    write -> record -> the next deadline.
 
     State changes (arm, disarm, fault, E-stop) happen only in the loop thread: requests
     from other threads go through ``requests`` (bounded, applied between ticks), except
@@ -86,8 +147,8 @@ class LoopRunner:
     are never refused or queued behind anything (``request_estop``, ``request_disarm``).
     """
 
-    def __init__(self, *, cycle: ControlCycle, safety: Safety, clock, rate_hz: float, n_ticks: int | None,
-                 sink, epoch_offset_ns: int, auto_arm: bool, with_plant: bool, stop: threading.Event,
+    def __init__(self, *, cycle: ControlCycle, safety: Safety, clock: Clock, rate_hz: float, n_ticks: int | None,
+                 sink: LogSink, epoch_offset_ns: int, auto_arm: bool, with_plant: bool, stop: threading.Event,
                  status: "queue.Queue | None" = None, status_interval_s: float = 0.25,
                  requests: "queue.Queue | None" = None, stats_capacity: int = _STATS_CAPACITY,
                  programme: "Profile | Programme | None" = None, arm_after_ticks: int = 0,
@@ -100,9 +161,11 @@ class LoopRunner:
         self.period_s = 1.0 / rate_hz
         self.rate_hz = rate_hz
         self.n_ticks = n_ticks  # with auto_arm: counted from the tick that armed
+        self._end_tick = n_ticks  # the run ends before this tick (None: when stopped); set by the arm
         self.sink = sink
         self.epoch_offset_ns = epoch_offset_ns
         self.auto_arm = auto_arm
+        self._auto_arm_pending = auto_arm  # until this run's auto-arm succeeds (``_supervise``)
         self.with_plant = with_plant
         self.stop = stop
         self.stop_reason: str | None = None  # set by whoever sets ``stop`` (e.g. "SIGTERM")
@@ -123,11 +186,8 @@ class LoopRunner:
         self._estop_req, self._disarm_req = threading.Event(), threading.Event()
         self._estop_done: deque = deque()  # callbacks of the requesters (deque: thread-safe appends)
         self._disarm_done: deque = deque()
-        self._lat = _Ring(stats_capacity)
-        self._comp = _Ring(stats_capacity)
-        self._read = _Ring(stats_capacity)   # per phase: read (driver), update (safety + PID), write
-        self._upd = _Ring(stats_capacity)
-        self._wr = _Ring(stats_capacity)
+        self._times = _TickTimes(stats_capacity)  # per phase: read (driver), update (safety + PID), write
+        self._deadlines = Deadlines(0.0, self.period_s)  # the run's, from its start
         self.report = LoopReport()
         self.tick_count = 0  # read by watchdog monitors: progress of the loop
         # a bus backend's raw frames, handed to the sink with each tick
@@ -233,9 +293,63 @@ class LoopRunner:
                 while waiting:
                     waiting.popleft()(self.safety.state.value)
 
-    # --- the tick's phases ---
+    # --- the run: the tick's phases, in order (docs/architecture.md, "The tick") ---
+    def run(self) -> LoopReport:
+        """Tick until stopped, the run's end, or a phase that ends it; then the exit tick."""
+        dl = self._begin()
+        clock, stop, requests, perf = self.clock, self.stop, self.requests, time.perf_counter
+        estop_req, disarm_req = self._estop_req, self._disarm_req
+        read, supervise, update_and_write = self._read, self._supervise, self._update_and_write
+        record, advance = self._record, self._advance
+        start = self.start_s
+        try:
+            while not stop.is_set():
+                k = dl.k
+                if self._end_tick is not None and k >= self._end_tick:
+                    break
+                deadline = dl.deadline_s
+                clock.sleep_until(deadline)
+                wake = clock.now()
+                if estop_req.is_set() or disarm_req.is_set():
+                    self._urgent(wake)                                      # 1. urgent flags
+                if requests is not None and not requests.empty():
+                    self._serve_requests(wake)                              # 2. requests
+                t0 = perf()
+                s, health = read(wake)                                      # 3. read
+                t1 = perf()
+                armed = supervise(s, health, wake, k)                       # 4. supervise
+                u, tw, armed = update_and_write(armed, deadline - start, wake, perf)  # 5. update + write
+                record(k, deadline, wake, s, u, armed, t0, t1, tw, perf())  # 6. record
+                advance(k, armed)                                           # 7. the next deadline
+        except _EndOfRun:
+            pass
+        return self._finish()
+
+    def _begin(self) -> Deadlines:
+        """The run's start: its time origin, its deadlines, its counts from zero."""
+        start = self.clock.now()
+        self.start_s = start
+        self.wall0_s = time.perf_counter()
+        dl = self._deadlines = Deadlines(start, self.period_s)
+        self._auto_arm_pending = self.auto_arm
+        self._end_tick = self.n_ticks
+        self.on_time_ticks = 0
+        self.report.ticks_executed = 0
+        self._times.max_lateness_us = 0.0
+        self.event(start, INFO, "state", f"{self.safety.state.value}: loop started")
+        return dl
+
+    def _read(self, now_s: float) -> tuple[TelemetrySample | None, DriverHealth]:
+        """3. The newest telemetry (None before the first) and the driver's health; a failed read
+        ends the run."""
+        try:
+            return self.cycle.read(now_s), self.driver.health(now_s)
+        except Exception as exc:  # noqa: BLE001  the backend is gone: safe state, end of run
+            self._fault(now_s, "backend", f"driver read failed: {exc}")
+            raise _EndOfRun from exc
+
     def _supervise(self, s, health, now_s: float, k: int) -> bool:
-        """Safety between read and update; auto-arm (`ewbd run`). True if this tick drives the motor."""
+        """4. Safety between read and update; auto-arm (`ewbd run`). True if this tick drives the motor."""
         safety = self.safety
         if safety.state is LoopState.ARMED:
             fault = safety.check(s, health, now_s)
@@ -276,36 +390,45 @@ class LoopRunner:
             self.pid.retune(params)  # at rest: reset every tick anyway
 
     def _update_and_write(self, armed: bool, run_time_s: float, now_s: float, perf) -> tuple[float, float, bool]:
-        """The controller's command (armed) or the disarmed hold (0 V); returns (u, t_write, armed)."""
+        """5. The controller's command (armed) or the disarmed hold (0 V); returns (u, t_write, armed).
+        A failed update or write ends the run."""
         cycle = self.cycle
-        if armed:
-            u = cycle.update(run_time_s)
-            fault = self.safety.check_command(u)
-            if fault is not None:
-                self._fault(now_s, *fault)  # the safe state is the write
-                return 0.0, perf(), False
+        try:
+            if armed:
+                u = cycle.update(run_time_s)
+                fault = self.safety.check_command(u)
+                if fault is not None:
+                    self._fault(now_s, *fault)  # the safe state is the write
+                    return 0.0, perf(), False
+                tw = perf()
+                cycle.write(u)
+                return u, tw, True
             tw = perf()
-            cycle.write(u)
-            return u, tw, True
-        tw = perf()
-        cycle.hold(run_time_s)
-        return 0.0, tw, False
+            cycle.hold(run_time_s)
+            return 0.0, tw, False
+        except Exception as exc:  # noqa: BLE001  the backend is gone: safe state, end of run
+            self._fault(now_s, "backend", f"driver write failed: {exc}")
+            raise _EndOfRun from exc
 
-    def _record(self, k: int, t_ns: int, s, u: float, armed: bool, late_us: float, compute_us: float,
-                overruns: int) -> None:
-        """One tick into the log; order = ``TICK_FIELDS`` (ewbd/mcaplog/records.py)."""
-        pid, r = self.pid, self.cycle.setpoint_n
-        x = self.driver.plant_state() if self.with_plant else None
-        self.sink.log_tick((k, t_ns, self.epoch_offset_ns + round(s.time_s * 1e9), s.current_a,
-                            s.encoder_counts, s.encoder_angle_rad, s.force_n, r, r - s.force_n, u,
-                            pid.p_term_v if armed else 0.0, pid.i_term_v if armed else 0.0,
-                            pid.d_term_v if armed else 0.0, pid.saturated and armed, late_us, compute_us,
-                            overruns) + self.driver.alive_counters()
-                           + (int(s.driver_state), s.fault_bits, self._encoder_speed(s))
-                           + (_STATE_CODE[self.safety.state], armed,
-                              NAN if self.scheduling is None else self.scheduling.mu_estimate)
-                           + (tuple(x) if x is not None else _NO_PLANT))
-        if self._take_frames is not None:  # the raw bus of this tick, with it
+    def _record(self, k: int, deadline_s: float, wake_s: float, s, u: float, armed: bool,
+                t0: float, t1: float, tw: float, t2: float) -> None:
+        """6. The tick into the log (once there is telemetry), its timing (``t0`` read, ``t1`` update,
+        ``tw`` write, ``t2`` done), and the live status."""
+        late_us = (wake_s - deadline_s) * 1e6
+        compute_us = (t2 - t0) * 1e6
+        if s is not None:
+            self._log_tick(k, self.epoch_offset_ns + round(deadline_s * 1e9), s, u, armed, late_us, compute_us,
+                           self._deadlines.overruns)
+        self._times.add(late_us, compute_us, (t1 - t0) * 1e6, (tw - t1) * 1e6, (t2 - tw) * 1e6)
+        self.tick_count = k + 1
+        if self.status is not None and k % self.status_every == 0:
+            self._post_status(k, late_us, self._deadlines.overruns, self.cycle.setpoint_n, s)
+
+    def _log_tick(self, k: int, t_ns: int, s, u: float, armed: bool, late_us: float, compute_us: float,
+                  overruns: int) -> None:
+        """One tick into the log, its values by name (``TICK_SOURCES``), and the raw bus of this tick with it."""
+        self.sink.log_tick(_tick_record(self, k, t_ns, s, u, armed, late_us, compute_us, overruns))
+        if self._take_frames is not None:
             frames = self._take_frames()
             if frames:
                 self.sink.log_frames(frames)
@@ -320,6 +443,57 @@ class LoopRunner:
             self._enc_t, self._enc_a = t, s.encoder_angle_rad
         return self._enc_w
 
+    def _advance(self, k: int, armed: bool) -> None:
+        """7. The next deadline: a late tick skips the periods it missed, counted (armed, too many in a
+        row are a fault); a failed log writer ends the run."""
+        clock, dl = self.clock, self._deadlines
+        missed = dl.advance(clock.now())
+        if missed:
+            self.on_time_ticks = 0
+            self.overruns = dl.overruns
+            self.event(clock.now(), WARNING, "overrun", f"tick {k} overran: skipped {missed} period(s)")
+        else:
+            self.on_time_ticks += 1
+        if armed:
+            fault = self.safety.overrun(missed)
+            if fault is not None:
+                self._fault(clock.now(), *fault)
+        self.report.ticks_executed += 1
+        if self.sink.writer_error is not None:
+            self._writer_fault()
+            raise _EndOfRun
+
+    def _writer_fault(self) -> None:
+        """A failed log writer is a fault (latched once)."""
+        if self.safety.state is not LoopState.FAULT:
+            self._fault(self.clock.now(), "log_writer", f"log writer failed: {self.sink.writer_error}")
+
+    def _finish(self) -> LoopReport:
+        """The exit: the safe state, the exit's disarm, its record; the run's report."""
+        safety, rep = self.safety, self.report
+        self._safe_state()
+        if self.sink.writer_error is not None:
+            self._writer_fault()
+        rep.final_state = safety.state.value  # the state the run ended in (before the exit's disarm)
+        if safety.state is LoopState.ARMED:
+            safety.disarm()
+            self.source.cancel()
+            why = (f"stopped by {self.stop_reason}" if self.stop_reason
+                   else "stopped" if self.stop.is_set() else "end of the run")
+            self.event(self.clock.now(), INFO, "state", f"disarmed: {why}; safe state commanded")
+        if self.sink.writer_error is None:
+            self._record_final(self.tick_count)
+        dl, times = self._deadlines, self._times
+        rep.wall_s = time.perf_counter() - self.wall0_s
+        rep.ticks = self.tick_count
+        rep.overruns = dl.overruns
+        rep.skipped_periods = dl.skipped
+        rep.lateness_us, rep.compute_us, rep.read_us, rep.update_us, rep.write_us = times.values()
+        rep.max_lateness_us = times.max_lateness_us
+        rep.fault_cause = safety.fault_cause
+        rep.fault_counts = dict(safety.counts)
+        return rep
+
     def _record_final(self, k: int) -> None:
         """The safe-state command as the log's last /ewb/control message: the log shows how it ended."""
         # at the deadline of the tick that would have followed (or now, if that is later)
@@ -331,110 +505,8 @@ class LoopRunner:
         if s is None:
             return
         self.cycle.setpoint_n = 0.0
-        self._record(k, self.epoch_offset_ns + round(now * 1e9), s, 0.0, False, NAN, NAN, self.report.overruns)
-
-    def run(self) -> LoopReport:
-        clock, cycle, driver, safety, sink = self.clock, self.cycle, self.driver, self.safety, self.sink
-        period, offset = self.period_s, self.epoch_offset_ns
-        perf = time.perf_counter
-        lat_add, comp_add, read_add = self._lat.add, self._comp.add, self._read.add
-        upd_add, wr_add = self._upd.add, self._wr.add
-        supervise, update_and_write, record, urgent = self._supervise, self._update_and_write, self._record, self._urgent
-        estop_req, disarm_req = self._estop_req, self._disarm_req
-        start = clock.now()
-        self.start_s = start
-        wall0 = self.wall0_s = time.perf_counter()
-        dl = Deadlines(start, period)
-        rep = self.report
-        self._auto_arm_pending = self.auto_arm
-        self._end_tick = self.n_ticks
-        self.on_time_ticks = 0
-        requests = self.requests
-        max_late = 0.0
-        executed = 0
-        self.event(start, INFO, "state", f"{safety.state.value}: loop started")
-        while not self.stop.is_set():
-            k = dl.k
-            if self._end_tick is not None and k >= self._end_tick:
-                break
-            deadline = dl.deadline_s
-            clock.sleep_until(deadline)
-            wake = clock.now()
-            late_us = (wake - deadline) * 1e6
-            if estop_req.is_set() or disarm_req.is_set():
-                urgent(wake)
-            if requests is not None and not requests.empty():
-                self._serve_requests(wake)
-            t0 = perf()
-            try:
-                s = cycle.read(wake)
-                health = driver.health(wake)
-            except Exception as exc:  # noqa: BLE001  the backend is gone: safe state, end of run
-                self._fault(wake, "backend", f"driver read failed: {exc}")
-                break
-            t1 = perf()
-            armed = supervise(s, health, wake, k)
-            try:
-                u, tw, armed = update_and_write(armed, deadline - start, wake, perf)
-            except Exception as exc:  # noqa: BLE001
-                self._fault(wake, "backend", f"driver write failed: {exc}")
-                break
-            t2 = perf()
-            compute_us = (t2 - t0) * 1e6
-            if s is not None:
-                record(k, offset + round(deadline * 1e9), s, u, armed, late_us, compute_us, dl.overruns)
-            lat_add(late_us)
-            comp_add(compute_us)
-            read_add((t1 - t0) * 1e6)
-            upd_add((tw - t1) * 1e6)
-            wr_add((t2 - tw) * 1e6)
-            if late_us > max_late:
-                max_late = late_us
-            self.tick_count = k + 1
-            if self.status is not None and k % self.status_every == 0:
-                self._post_status(k, late_us, dl.overruns, cycle.setpoint_n, s)
-            missed = dl.advance(clock.now())
-            if missed:
-                self.on_time_ticks = 0
-                self.overruns = dl.overruns
-                self.event(clock.now(), WARNING, "overrun", f"tick {k} overran: skipped {missed} period(s)")
-            else:
-                self.on_time_ticks += 1
-            if armed:
-                fault = safety.overrun(missed)
-                if fault is not None:
-                    self._fault(clock.now(), *fault)
-            executed += 1
-            if sink.writer_error is not None:
-                if safety.state is not LoopState.FAULT:
-                    self._fault(clock.now(), "log_writer", f"log writer failed: {sink.writer_error}")
-                break
-        self._safe_state()
-        if sink.writer_error is not None and safety.state is not LoopState.FAULT:
-            self._fault(clock.now(), "log_writer", f"log writer failed: {sink.writer_error}")
-        rep.final_state = safety.state.value  # the state the run ended in (before the exit's disarm)
-        if safety.state is LoopState.ARMED:
-            safety.disarm()
-            self.source.cancel()
-            why = (f"stopped by {self.stop_reason}" if self.stop_reason
-                   else "stopped" if self.stop.is_set() else "end of the run")
-            self.event(clock.now(), INFO, "state", f"disarmed: {why}; safe state commanded")
-        if sink.writer_error is None:
-            self._record_final(self.tick_count)
-        rep.wall_s = time.perf_counter() - wall0
-        rep.ticks = self.tick_count
-        rep.ticks_executed = executed
-        rep.overruns = dl.overruns
-        rep.skipped_periods = dl.skipped
-        rep.lateness_us = self._lat.values()
-        rep.compute_us = self._comp.values()
-        rep.read_us = self._read.values()
-        rep.update_us = self._upd.values()
-        rep.write_us = self._wr.values()
-        rep.max_lateness_us = max_late
-        rep.fault_cause = safety.fault_cause
-        rep.fault_counts = dict(safety.counts)
-        return rep
+        # the report's overruns are still the previous run's here (0 in a first run): as the log has always had them
+        self._log_tick(k, self.epoch_offset_ns + round(now * 1e9), s, 0.0, False, NAN, NAN, self.report.overruns)
 
     def _serve_requests(self, now_s: float) -> None:
         """Control requests from other threads, applied between ticks (never blocks)."""

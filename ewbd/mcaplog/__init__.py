@@ -1,12 +1,13 @@
 """MCAP logging for ewbd: a writer process fed binary tick batches by the control loop.
 
-The names below are imported on first use, so that ``ewbd.mcaplog._spawn`` (standard library
-only) can start the writer process before numpy is imported.
+Rule: the names below are imported on first use, so that ``start_ahead`` (ewbd.mcaplog._spawn,
+standard library only) can start the writer process before numpy is imported.
 """
 from importlib import import_module
 
 _EXPORTS = {"LogPathError": ".errors", "LoggerStats": "ewbd.loop.sink", "McapLogger": ".writer",
-            "TICK_FIELDS": ".records", "TICK_STRUCT": ".records", "pack_tick": ".records"}
+            "TICK_FIELDS": ".records", "TICK_STRUCT": ".records", "pack_tick": ".records",
+            "start_ahead": "._spawn"}
 __all__ = sorted(_EXPORTS)
 
 

@@ -6,7 +6,7 @@ take a good part of `ewbd run`'s start-up, so `ewbd run` starts one first thing
 (:func:`start_ahead`): it imports while the parent loads its config and opens the backend,
 then waits on its stdin for its configuration, which :meth:`McapLogger.start` sends.  A writer
 started ahead and never configured (the run refused) reads EOF and exits, having created
-nothing.  Standard library only: importing this must cost nothing.
+nothing.  Rule: standard library only -- importing this must cost nothing.
 """
 from __future__ import annotations
 
@@ -21,15 +21,15 @@ from pathlib import Path
 # line on, so that a Ctrl-C on the terminal during start-up cannot kill the writer
 _BOOT = ("import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
          "signal.signal(signal.SIGTERM, signal.SIG_IGN); from {module} import main; main()")
-#: the module whose main() the writer process runs (a test substitutes a wrapper of it)
+#: the module whose main() the writer process runs, read when a writer starts
 WRITER_MODULE = "ewbd.mcaplog._proc"
 
 
 class WriterProcess:
     """A started writer process waiting for its configuration, with its doorbell and status pipes."""
 
-    def __init__(self, module: str = WRITER_MODULE):
-        self.module = module
+    def __init__(self):
+        self.module = module = WRITER_MODULE
         db_r, db_w = os.pipe()
         st_r, st_w = os.pipe()
         os.set_inheritable(db_r, True)
@@ -80,15 +80,15 @@ def start_ahead() -> None:
         atexit.register(_discard_ahead)
 
 
-def take(module: str = WRITER_MODULE) -> WriterProcess:
-    """The writer started ahead (if it runs ``module``), else a new one."""
+def take() -> WriterProcess:
+    """The writer started ahead (if it still runs, and runs WRITER_MODULE), else a new one."""
     global _ahead
     wp, _ahead = _ahead, None
-    if wp is not None and wp.proc.poll() is None and wp.module == module:
+    if wp is not None and wp.proc.poll() is None and wp.module == WRITER_MODULE:
         return wp
     if wp is not None:
         wp.discard()
-    return WriterProcess(module)
+    return WriterProcess()
 
 
 def _discard_ahead() -> None:

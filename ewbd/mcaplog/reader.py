@@ -9,6 +9,7 @@ proven instead of stepped) and gathers each channel's bodies, which one ``np.fro
 with the schema's CDR dtype decodes.  Records that break the pattern (events, schemas, any
 other writer's layout) are walked one by one, and messages that are not fixed structs are
 decoded by :class:`ewbd.mcaplog.cdr.Decoder`; logs of the earlier JSON encoding still read.
+Rule: every byte offset into a record comes from the record layouts of mcap_layout.py.
 """
 from __future__ import annotations
 
@@ -21,15 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from .cdr import CDR_BE, CDR_LE, Decoder, SchemaError, fixed_dtype
+from .mcap_layout import (ATTACHMENT_HEAD, CHANNEL_HEAD, CHUNK_HEAD, MAGIC, MESSAGE_HEADER, MESSAGE_HEADER_SIZE,
+                          MESSAGE_KEY, MESSAGE_LENGTH_BEFORE_BODY, OP_ATTACHMENT, OP_CHANNEL, OP_CHUNK, OP_FOOTER,
+                          OP_MESSAGE, OP_METADATA, OP_SCHEMA, RECORD_PREFIX, SCHEMA_HEAD)
 from .records import BOOL_FIELDS, INT_FIELDS
 from .schemas import EVENTS_TOPIC, FIELD_TYPES
 
-MAGIC = b"\x89MCAP0\r\n"
-OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
-OP_ATTACHMENT, OP_METADATA, OP_DATA_END = 0x09, 0x0C, 0x0F
-MSG_HEADER_SIZE = 31  # opcode, length, channel, sequence, log time, publish time
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
-_BYTES8 = np.arange(8)
 
 
 @dataclass
@@ -73,14 +72,22 @@ class _Truncated(Exception):
 
 
 # ------------------------------------------------------------------ record fields
+def _prefixed(buf, off: int, length: struct.Struct = _U32) -> tuple[bytes, int]:
+    """The bytes at ``off`` after their length (u32: strings, maps, schema data; u64: chunk records,
+    attachment data); the offset after them."""
+    (n,) = length.unpack_from(buf, off)
+    start = off + length.size
+    return bytes(buf[start:start + n]), start + n
+
+
 def _str(buf, off: int) -> tuple[str, int]:
-    (n,) = _U32.unpack_from(buf, off)
-    return bytes(buf[off + 4:off + 4 + n]).decode("utf-8", "replace"), off + 4 + n
+    data, off = _prefixed(buf, off)
+    return data.decode("utf-8", "replace"), off
 
 
 def _map(buf, off: int) -> dict[str, str]:
     (n,) = _U32.unpack_from(buf, off)
-    off += 4
+    off += _U32.size
     end, out = off + n, {}
     while off < end:
         k, off = _str(buf, off)
@@ -119,15 +126,15 @@ class _Reader:
     # -------------------------------------------------------------- top level
     def read(self, buf) -> None:
         n = len(buf)
-        if bytes(buf[:8]) != MAGIC:
+        if bytes(buf[:len(MAGIC)]) != MAGIC:
             raise _Truncated("no MCAP magic")
-        off = 8
+        off = len(MAGIC)
         while off < n:
-            if off + 9 > n:
+            if off + RECORD_PREFIX.size > n:
                 raise _Truncated(f"record header cut at byte {off}")
-            op = buf[off]
-            (ln,) = _U64.unpack_from(buf, off + 1)
-            start, end = off + 9, off + 9 + ln
+            op, ln = RECORD_PREFIX.unpack_from(buf, off)
+            start = off + RECORD_PREFIX.size
+            end = start + ln
             if end > n:
                 raise _Truncated(f"record (opcode 0x{op:02x}) cut at byte {off}")
             if op == OP_CHUNK:
@@ -141,11 +148,10 @@ class _Reader:
         raise _Truncated("no footer")
 
     def _chunk(self, buf, start: int, end: int) -> None:
-        (usize,) = _U64.unpack_from(buf, start + 16)
-        compression, off = _str(buf, start + 28)
-        (clen,) = _U64.unpack_from(buf, off)
-        data = buf[off + 8:off + 8 + clen]
-        if off + 8 + clen > end:
+        _start_time, _end_time, usize, _crc = CHUNK_HEAD.unpack_from(buf, start)
+        compression, off = _str(buf, start + CHUNK_HEAD.size)
+        data, records_end = _prefixed(buf, off, _U64)
+        if records_end > end:
             raise _Truncated("chunk records beyond the chunk")
         if compression == "zstd":
             import zstandard
@@ -163,14 +169,13 @@ class _Reader:
 
     def _record(self, op: int, buf, start: int, end: int, u8, off: int) -> None:
         if op == OP_SCHEMA:
-            (sid,) = _U16.unpack_from(buf, start)
-            name, o = _str(buf, start + 2)
+            (sid,) = SCHEMA_HEAD.unpack_from(buf, start)
+            name, o = _str(buf, start + SCHEMA_HEAD.size)
             enc, o = _str(buf, o)
-            (dl,) = _U32.unpack_from(buf, o)
-            self.schemas[sid] = (name, enc, bytes(buf[o + 4:o + 4 + dl]))
+            self.schemas[sid] = (name, enc, _prefixed(buf, o)[0])
         elif op == OP_CHANNEL:
-            cid, sid = struct.unpack_from("<HH", buf, start)
-            topic, o = _str(buf, start + 4)
+            cid, sid = CHANNEL_HEAD.unpack_from(buf, start)
+            topic, o = _str(buf, start + CHANNEL_HEAD.size)
             enc, o = _str(buf, o)
             if cid not in self.channels:
                 self.channels[cid] = _Channel(cid, topic, enc, sid)
@@ -183,10 +188,9 @@ class _Reader:
             name, o = _str(buf, start)
             self.metadata[name] = _map(buf, o)
         elif op == OP_ATTACHMENT:
-            name, o = _str(buf, start + 16)
+            name, o = _str(buf, start + ATTACHMENT_HEAD.size)
             media, o = _str(buf, o)
-            (dl,) = _U64.unpack_from(buf, o)
-            self.attachments[name] = (media, bytes(buf[o + 8:o + 8 + dl]))
+            self.attachments[name] = (media, _prefixed(buf, o, _U64)[0])
 
     def _add_messages(self, cid: int, u8, first: int, count: int = 1, stride: int = 0) -> None:
         """``count`` Message records of channel ``cid`` at ``first``, ``first + stride``, ... in ``u8``."""
@@ -203,18 +207,18 @@ class _Reader:
         run: list[tuple[int, int, int]] = []  # (offset, length, channel) of the Message records walked in a row
         seen: dict[tuple[int, int], int] = {}  # (length, channel) -> its index in run
         while off < n:
-            op = raw[off]
-            (ln,) = _U64.unpack_from(raw, off + 1)
-            end = off + 9 + ln
+            op, ln = RECORD_PREFIX.unpack_from(raw, off)
+            start = off + RECORD_PREFIX.size
+            end = start + ln
             if end > n:
                 raise _Truncated("record beyond its chunk")
             if op != OP_MESSAGE:
                 self._flush_run(u8, run)
                 run, seen = [], {}
-                self._record(op, raw, off + 9, end, u8, off)
+                self._record(op, raw, start, end, u8, off)
                 off = end
                 continue
-            (cid,) = _U16.unpack_from(raw, off + 9)
+            (cid,) = _U16.unpack_from(raw, start)
             j = seen.get((ln, cid))
             if j is not None:  # this record repeats run[j]: try run[j:] as the period
                 periods = self._periods(u8, raw, off, run[j:])
@@ -241,10 +245,10 @@ class _Reader:
             return 0
         ok = np.ones(count, dtype=bool)
         for off, ln, cid in run:
-            hdr = _strided(u8, at + off - run[0][0], count, period, 11)  # opcode, length, channel
-            ok &= hdr[:, 0] == OP_MESSAGE
-            ok &= np.ascontiguousarray(hdr[:, 1:9]).view("<u8").ravel() == ln
-            ok &= np.ascontiguousarray(hdr[:, 9:11]).view("<u2").ravel() == cid
+            key = _headers(u8, at + off - run[0][0], count, period, MESSAGE_KEY)
+            ok &= key["op"] == OP_MESSAGE
+            ok &= key["len"] == ln
+            ok &= key["chan"] == cid
         bad = np.flatnonzero(~ok)
         return int(bad[0]) if len(bad) else count
 
@@ -276,16 +280,21 @@ def _strided(u8: np.ndarray, first: int, count: int, stride: int, width: int) ->
     return np.lib.stride_tricks.as_strided(u8[first:], shape=(count, width), strides=(stride, 1), writeable=False)
 
 
+def _headers(u8: np.ndarray, first: int, count: int, stride: int, layout: np.dtype) -> np.ndarray:
+    """``count`` record headers of ``layout``, ``stride`` apart from ``first`` (a copy)."""
+    rows = np.ascontiguousarray(_strided(u8, first, count, stride, layout.itemsize))
+    return rows.view(layout).ravel()
+
+
 def _gather(parts: list) -> tuple[list, np.ndarray, np.ndarray]:
     """The bodies (per run of equal lengths a 2-D uint8 array), log and publish times of ``parts``."""
     bodies, log_t, pub_t = [], [], []
     for u8, first, count, stride in parts:
-        hdr = np.ascontiguousarray(_strided(u8, first, count, stride, MSG_HEADER_SIZE))
-        lens = hdr[:, 1:9].copy().view("<u8").ravel()
-        log_t.append(hdr[:, 15:23].copy().view("<u8").ravel())
-        pub_t.append(hdr[:, 23:31].copy().view("<u8").ravel())
-        body_len = int(lens[0]) - 22  # a strided part has one length (checked by _periods)
-        rows = _strided(u8, first + MSG_HEADER_SIZE, count, stride, body_len)
+        hdr = _headers(u8, first, count, stride, MESSAGE_HEADER)
+        log_t.append(hdr["log"])
+        pub_t.append(hdr["pub"])
+        body_len = int(hdr["len"][0]) - MESSAGE_LENGTH_BEFORE_BODY  # a strided part has one length (checked by _periods)
+        rows = _strided(u8, first + MESSAGE_HEADER_SIZE, count, stride, body_len)
         if bodies and bodies[-1][-1].shape[1] == body_len:  # merge runs of one body length
             bodies[-1].append(rows)
         else:

@@ -1,12 +1,14 @@
 """Binary layout of one control-loop tick as handed from the loop to the log writer.
 
 The loop calls :func:`pack_tick` (or ``TICK_STRUCT.pack_into``) with a tuple whose order is
-:data:`TICK_FIELDS`.  The writer process unpacks whole batches at once with
-:data:`TICK_DTYPE` (a numpy structured dtype with exactly the same packed layout).
+:data:`TICK_FIELDS`; it builds that tuple by name, with :func:`tick_builder`.  The writer
+process unpacks whole batches at once with :data:`TICK_DTYPE` (a numpy structured dtype with
+exactly the same packed layout).
 """
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -84,3 +86,28 @@ iter_unpack_ticks = TICK_STRUCT.iter_unpack
 def unpack_batch(data: bytes | memoryview) -> np.ndarray:
     """View a blob of packed ticks as a structured numpy array (no copy)."""
     return np.frombuffer(data, dtype=TICK_DTYPE)
+
+
+def tick_builder(sources: Mapping[str, str], *, args: Sequence[str], prelude: Mapping[str, str] | None = None,
+                 namespace: Mapping[str, object] | None = None,
+                 fields: Sequence[str] = TICK_FIELDS) -> Callable[..., tuple]:
+    """A function of ``args`` that returns one tick record: the values in ``fields`` order, each
+    from the expression ``sources`` gives for its name (over ``args``, the names of ``prelude``,
+    computed first and in order, and ``namespace``).
+
+    Every field must have a source and every source a field: otherwise a ValueError naming them,
+    here, when the loop's module is imported.  The function is generated once (as
+    ``collections.namedtuple`` generates its methods) so that a tick costs what one tuple display
+    costs: no dict and no call per field."""
+    missing = [f for f in fields if f not in sources]
+    unknown = [f for f in sources if f not in fields]
+    if missing or unknown:
+        raise ValueError("tick record: " + "; ".join(
+            f"{what}: {', '.join(names)}" for what, names in (("fields without a source", missing),
+                                                             ("sources of no field", unknown)) if names))
+    lines = [f"def tick_record({', '.join(args)}):"]
+    lines += [f"    {name} = {expr}" for name, expr in (prelude or {}).items()]
+    lines.append("    return (" + ", ".join(f"({sources[f]})" for f in fields) + ",)")
+    scope = dict(namespace or {})
+    exec(compile("\n".join(lines), "<tick record>", "exec"), scope)  # noqa: S102  our own expressions
+    return scope["tick_record"]

@@ -25,10 +25,15 @@ of `ewbd run` and `ewbd report` agree to the bit); the loop's own timing diagnos
 its summary; counters and codes are the smallest integers that hold them.  NaN and inf stay
 NaN and inf (CDR carries IEEE floats).  ``/ewb/events`` is ``foxglove_msgs/msg/Log``, which
 Foxglove's Log panel reads.
+
+Rule: the channels a log has, in their order, are declared here only
+(:func:`register_log_channels`): the MCAP file and the live view register the same list.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 from .records import FIELD_INDEX
 
@@ -165,3 +170,25 @@ uint32 nanosec
 
 def schema_bytes(schema: str) -> bytes:
     return schema.encode()
+
+
+@dataclass(frozen=True)
+class ChannelDecl:
+    """One channel as the MCAP file and the live view both declare it."""
+    topic: str
+    schema_name: str
+    schema_data: bytes
+    message_encoding: str = MESSAGE_ENCODING
+    schema_encoding: str = SCHEMA_ENCODING
+
+
+Channel = TypeVar("Channel")
+
+
+def register_log_channels(register: Callable[[ChannelDecl], Channel],
+                          with_plant: bool) -> tuple[list[tuple[Channel, TopicSpec]], Channel]:
+    """Each channel of a log registered with ``register`` (an MCAP writer's or a live server's), in
+    the order of the file: the tick topics (with their TopicSpec, for the encoder), then the events."""
+    ticks = [(register(ChannelDecl(spec.topic, spec.schema_name, schema_bytes(topic_schema(spec)))), spec)
+             for spec in topics_for(with_plant)]
+    return ticks, register(ChannelDecl(EVENTS_TOPIC, LOG_SCHEMA_NAME, schema_bytes(LOG_SCHEMA)))

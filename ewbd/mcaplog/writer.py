@@ -1,14 +1,15 @@
 """McapLogger: the control loop's handle on the MCAP writer process.
 
-Threading contract: ``log_tick`` and ``flush_pending`` are called from the control-loop thread
-only; ``log_event``, ``dropped_ticks`` and ``writer_error`` may be called from any thread.
+Rule (threading contract): ``log_tick``, ``log_frames`` and ``flush_pending`` are called from the
+control-loop thread only; ``log_event``, ``dropped_ticks`` and ``writer_error`` may be called from
+any thread.  The loop side only copies into the shared-memory ring (ring.py); the writer process
+(_proc.py) does all the encoding and writing.
 """
 from __future__ import annotations
 
 import atexit
 import mmap
 import os
-import struct
 import subprocess
 import tempfile
 import threading
@@ -17,15 +18,15 @@ import weakref
 from multiprocessing.connection import Connection
 from pathlib import Path
 
-from . import _ring, _spawn
+from ewbd.canlog import FRAME_SIZE
 from ewbd.loop.sink import LoggerStats, LogSink
 
+from . import _spawn
 from .errors import LogPathError
 from .records import TICK_SIZE, TICK_STRUCT
+from .ring import (COUNT, ERROR_FLAG_AT, FLAG, HEADER, KIND_EVENT, KIND_FRAMES, KIND_TICKS, READ_COUNT_AT, SLOT_HEADER,
+                   WRITE_COUNT_AT, pack_event, shm_size)
 
-_SLOT_HDR = struct.Struct("<II")
-_U64 = struct.Struct("<Q")
-_U32 = struct.Struct("<I")
 BATCH_MAX_AGE_NS = 50_000_000  # hand a batch over after ~50 ms even if not full
 
 
@@ -57,11 +58,9 @@ class McapLogger(LogSink):
         max_queued_batches: int = 64,
         flush_interval_s: float = 0.5,
         chunk_size: int = 1024 * 1024,
-        writer_module: str = _spawn.WRITER_MODULE,
         keep_columns: bool = False,
         live_socket: str | None = None,
         with_bus: bool = False,
-        _public_api_only: bool = False,
     ):
         if batch_ticks < 1 or max_queued_batches < 1:
             raise ValueError("batch_ticks and max_queued_batches must be >= 1")
@@ -76,14 +75,12 @@ class McapLogger(LogSink):
         self.n_slots = max_queued_batches
         self.flush_interval_s = flush_interval_s
         self.chunk_size = chunk_size
-        self.writer_module = writer_module  # the writer process's entry (tests wrap it to inject faults)
-        self._public_api_only = _public_api_only
         self.keep_columns = keep_columns  # the writer hands back what it wrote (`ewbd run`'s step table)
         self.live_socket = live_socket
         self.with_bus = with_bus  # a bus backend: the raw frames go to /ewb/can
         self._frames = bytearray()  # the raw frames of the current batch
         self._frames_dropped = 0
-        self.slot_size = max(8 + batch_ticks * TICK_SIZE, 8192)
+        self.slot_size = max(SLOT_HEADER.size + batch_ticks * TICK_SIZE, 8192)
         self._buf = bytearray(batch_ticks * TICK_SIZE)
         self._polls = 0
         self._n = 0
@@ -131,7 +128,23 @@ class McapLogger(LogSink):
 
     def _spawn(self) -> None:
         """The shared-memory ring, then the writer process (ewbd.mcaplog._spawn) configured with it."""
-        size = _ring.shm_size(self.n_slots, self.slot_size)
+        shm_path = self._map_ring()
+        try:
+            try:
+                wp = _spawn.take()
+            except BaseException:
+                self._unmap_ring()
+                raise
+            self._proc, self._db_fd = wp.proc, wp.doorbell_w
+            self._status = Connection(wp.status_r, writable=False)
+            ready = self._configure(wp, self._writer_config(shm_path))
+        finally:
+            os.unlink(shm_path)  # both sides have it mapped by now (or it is not needed)
+        self.fast_path = bool(ready.get("fast_path"))
+
+    def _map_ring(self) -> str:
+        """The ring's shared memory, mapped here; its file's path (for the writer to map it too)."""
+        size = shm_size(self.n_slots, self.slot_size)
         shm_dir = "/dev/shm" if os.path.isdir("/dev/shm") else None
         fd, shm_path = tempfile.mkstemp(prefix="ewbd-mcaplog-", dir=shm_dir)
         try:
@@ -140,10 +153,17 @@ class McapLogger(LogSink):
         finally:
             os.close(fd)
         self._mv = memoryview(self._mm)
-        cfg = {
+        return shm_path
+
+    def _unmap_ring(self) -> None:
+        self._mv.release()
+        self._mm.close()
+
+    def _writer_config(self, shm_path: str) -> dict:
+        return {
             "path": str(self.path),
             "shm_path": shm_path,
-            "shm_size": size,
+            "shm_size": len(self._mm),
             "n_slots": self.n_slots,
             "slot_size": self.slot_size,
             "metadata": self.metadata,
@@ -151,48 +171,36 @@ class McapLogger(LogSink):
             "with_plant": self.with_plant,
             "flush_interval_s": self.flush_interval_s,
             "chunk_size": self.chunk_size,
-            "public_api_only": self._public_api_only,
             "keep_columns": self.keep_columns,
             "lower_priority": not self.blocking,  # blocking = --fast: nothing to protect, the loop waits
             "live_socket": self.live_socket,  # the live view's datagram socket (ewbd/live.py), or None
             "with_bus": self.with_bus,
         }
-        try:
-            wp = _spawn.take(self.writer_module)
-        except BaseException:
-            self._mv.release()
-            self._mm.close()
-            os.unlink(shm_path)
-            raise
-        proc, db_w = wp.proc, wp.doorbell_w
-        status = Connection(wp.status_r, writable=False)
+
+    def _configure(self, wp: _spawn.WriterProcess, cfg: dict) -> dict:
+        """Send the writer its configuration and wait for its ready report (else end it, LogPathError)."""
+        proc = wp.proc
         try:
             wp.configure(cfg)
-            if not status.poll(60.0):
+            if not self._status.poll(60.0):
                 raise LogPathError("MCAP writer process did not start")
             try:
-                msg = status.recv()
+                msg = self._status.recv()
             except EOFError:
                 proc.wait(5)
                 msg = ("start_failed", f"writer process exited (code {proc.returncode})")
             if msg[0] != "ready":
                 proc.wait(5)
                 raise LogPathError(f"cannot start MCAP writer for {self.path}: {msg[1]}")
+            return msg[1]
         except BaseException:
-            os.close(db_w)
-            status.close()
+            os.close(self._db_fd)
+            self._status.close()
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(5)
-            self._mv.release()
-            self._mm.close()
+            self._unmap_ring()
             raise
-        finally:
-            os.unlink(shm_path)  # both sides have it mapped by now (or it is not needed)
-        self.fast_path = bool(msg[1].get("fast_path"))
-        self._proc = proc
-        self._db_fd = db_w
-        self._status = status
 
     # ------------------------------------------------------------------ hot path
     def log_tick(self, values: tuple) -> None:
@@ -214,12 +222,11 @@ class McapLogger(LogSink):
 
     def _handover_frames(self) -> None:
         """The batch's frames first (the writer keeps them before the ticks), in slots of whole frames."""
-        from ewbd.canlog import FRAME_SIZE
-        data, step = bytes(self._frames), (self.slot_size - 8) // FRAME_SIZE * FRAME_SIZE
+        data, step = bytes(self._frames), (self.slot_size - SLOT_HEADER.size) // FRAME_SIZE * FRAME_SIZE
         self._frames.clear()
         for off in range(0, len(data), step):
             part = data[off:off + step]
-            if not self._publish(_ring.KIND_FRAMES, part):
+            if not self._publish(KIND_FRAMES, part):
                 self._frames_dropped += len(part) // FRAME_SIZE
 
     def _handover(self) -> None:
@@ -229,7 +236,7 @@ class McapLogger(LogSink):
         self._n = 0
         self._off = 0
         self._deadline = time.monotonic_ns() + BATCH_MAX_AGE_NS
-        if not self._publish(_ring.KIND_TICKS, memoryview(self._buf)[:off]):
+        if not self._publish(KIND_TICKS, memoryview(self._buf)[:off]):
             self._ticks_dropped += n
             self._batches_dropped += 1
 
@@ -239,16 +246,17 @@ class McapLogger(LogSink):
             return False
         with self._lock:
             mm = self._mm
-            while self._w - _U64.unpack_from(mm, 0)[0] >= self.n_slots:
+            while self._w - COUNT.unpack_from(mm, READ_COUNT_AT)[0] >= self.n_slots:
                 if not self.blocking or self._writer_gone():
                     return False
                 time.sleep(0.0002)
-            off = _ring.HEADER + (self._w % self.n_slots) * self.slot_size
+            off = HEADER + (self._w % self.n_slots) * self.slot_size
             ln = len(payload)
-            _SLOT_HDR.pack_into(mm, off, kind, ln)
-            self._mv[off + 8 : off + 8 + ln] = payload
+            SLOT_HEADER.pack_into(mm, off, kind, ln)
+            start = off + SLOT_HEADER.size
+            self._mv[start : start + ln] = payload
             self._w += 1
-            _U64.pack_into(mm, 64, self._w)
+            COUNT.pack_into(mm, WRITE_COUNT_AT, self._w)
             try:
                 os.write(self._db_fd, b"\x01")
             except OSError:  # writer died: nothing will consume it
@@ -261,8 +269,8 @@ class McapLogger(LogSink):
 
     # ------------------------------------------------------------------ events / status
     def log_event(self, log_time_ns: int, level: int, name: str, message: str) -> None:
-        payload = _ring.pack_event(log_time_ns, level, name, message, self.slot_size - 8)
-        if not self._publish(_ring.KIND_EVENT, payload):
+        payload = pack_event(log_time_ns, level, name, message, self.slot_size - SLOT_HEADER.size)
+        if not self._publish(KIND_EVENT, payload):
             self._events_dropped += 1
 
     @property
@@ -280,7 +288,7 @@ class McapLogger(LogSink):
             # the shared-memory error flag every call; whether the process still lives (a
             # waitpid system call) only every 64th: this is asked once per loop tick
             self._polls += 1
-            if _U32.unpack_from(self._mm, 8)[0] or ((self._polls & 63) == 0 and self._proc.poll() is not None):
+            if FLAG.unpack_from(self._mm, ERROR_FLAG_AT)[0] or ((self._polls & 63) == 0 and self._proc.poll() is not None):
                 self._drain_status(0)
                 if self._error is None and self._proc.poll() is not None and not self._closed:
                     self._error = f"writer process died (exit code {self._proc.returncode})"

@@ -28,10 +28,10 @@ from typing import Literal, get_origin
 
 from ewbd.controller import ControllerParams
 from ewbd.errors import ProfileError
-from ewbd.profiles import REFERENCE_FULL_FORCE_N, Profile, parse_profile, table_from_data
+from ewbd.profiles import (REFERENCE_FULL_FORCE_N, Profile, check_profile_forces, force_limit_error, parse_profile,
+                           table_from_data)
 
-__all__ = ["COMMANDS", "Command", "Limits", "RequestError", "check_profile_forces", "error_reply",
-           "validate_request"]
+__all__ = ["COMMANDS", "Command", "Limits", "RequestError", "error_reply", "validate_request"]
 
 PROTOCOL_VERSION = 1
 MAX_SPEC_CHARS = 64
@@ -96,9 +96,9 @@ def _number(v: object, what: str) -> float:
 
 
 def _check_force(x: float, limits, what: str) -> None:
-    lo, hi = float(limits.min_setpoint_n), float(limits.max_setpoint_n)
-    if not lo <= x <= hi:
-        raise RequestError(f"{what} {x:g} N: outside [{lo:g}, {hi:g}] N")
+    error = force_limit_error(x, limits, what)
+    if error is not None:
+        raise RequestError(error)
 
 
 def _profile(p: object, limits) -> Profile:
@@ -130,14 +130,11 @@ def _profile(p: object, limits) -> Profile:
         raise RequestError(f"profile: expected a spec string or {{\"points\": ...}}, got {type(p).__name__}")
     if prof.duration_s > limits.max_profile_duration_s:
         raise RequestError(f"profile {prof.name}: {prof.duration_s:g} s, longer than {limits.max_profile_duration_s:g} s")
-    check_profile_forces(prof, limits)
+    try:
+        check_profile_forces(prof, limits)
+    except ProfileError as exc:
+        raise RequestError(str(exc)) from None
     return prof
-
-
-def check_profile_forces(prof: Profile, limits) -> None:
-    """Every force of the profile within [min_setpoint_n, max_setpoint_n] (``RequestError`` otherwise)."""
-    for x in (min(prof.values_n), max(prof.values_n)):
-        _check_force(x, limits, f"profile {prof.name}: force")
 
 
 def _gains(section: object, limits) -> dict[str, object]:

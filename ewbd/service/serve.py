@@ -23,11 +23,12 @@ from pathlib import Path
 
 
 from ewbd.config import ControllerChangeError
-from ewbd.controller import PID, ControllerParams
-from ewbd.daemon import EarlySignals, make_runner, new_logger, open_backend, run_threaded, safe_close, start_live_view
+from ewbd.controller import PID
 from ewbd.errors import LogPathError
-from ewbd.loop.runner import INFO, WARNING, LogSink
+from ewbd.loop.runner import INFO, WARNING
+from ewbd.loop.sink import LogSink
 from ewbd.loop.setpoint import SetpointSource
+from ewbd.runtime import EarlySignals, make_runner, new_logger, open_backend, run_threaded, safe_close, start_live_view
 from ewbd.safety import LoopState
 from ewbd.service.control import ControlServer
 from ewbd.service.notify import LoopNotifier, Notifier
@@ -193,66 +194,102 @@ class Service:
             cmd = validate_request(req, self.sv)
         except RequestError as exc:
             return error_reply(str(exc))
-        name = cmd.name
-        if name == "status":
-            return self.status()
-        if name in ("estop", "disarm"):  # never queued, never refused: a flag the loop reads every tick
-            reply: Future = Future()
-            r = self.runner
-            (r.request_estop if name == "estop" else r.request_disarm)(
-                lambda state: reply.set_result({"ok": True, "state": state}))
-            return reply
-        if name == "log_rotate":
-            self._rotate_now.set()
-            return {"ok": True, "message": "rotation requested"}
+        in_server = self.IN_SERVER.get(cmd.name)
+        if in_server is not None:
+            return in_server(self, cmd)
         return self._submit(lambda runner, now_s: self._apply(cmd, runner, now_s))
+
+    # the commands answered here, in the control server's thread
+    def _status(self, _cmd) -> dict:
+        return self.status()
+
+    def _estop(self, _cmd) -> Future:
+        return self._loop_flag(self.runner.request_estop)
+
+    def _disarm(self, _cmd) -> Future:
+        return self._loop_flag(self.runner.request_disarm)
+
+    @staticmethod
+    def _loop_flag(request) -> Future:
+        """estop, disarm: never queued, never refused: a flag the loop reads every tick."""
+        reply: Future = Future()
+        request(lambda state: reply.set_result({"ok": True, "state": state}))
+        return reply
+
+    def _log_rotate(self, _cmd) -> dict:
+        self._rotate_now.set()
+        return {"ok": True, "message": "rotation requested"}
 
     def _apply(self, cmd, runner, now_s) -> dict:
         """In the loop thread: the state changes a request asks for."""
-        t_run = now_s - runner.start_s
-        name = cmd.name
+        return self.IN_LOOP[cmd.name](self, cmd, runner, now_s)
+
+    # the commands applied in the loop thread, between two ticks
+    def _arm(self, _cmd, runner, now_s) -> dict:
+        if runner.safety.state is LoopState.ARMED:
+            return {"ok": True, "state": "armed", "message": "already armed"}
+        why = runner.arm(now_s)
+        return {"ok": why is None, **({"error": f"cannot arm: {why}"} if why else
+                                      {"state": "armed", "setpoint_n": 0.0})}
+
+    def _reset(self, _cmd, runner, now_s) -> dict:
+        if not runner.reset_fault(now_s):
+            return {"ok": False, "error": f"no latched fault (state {runner.safety.state.value})"}
+        runner.driver.reset_faults()  # and the driver board's own latch
+        return {"ok": True, "state": runner.safety.state.value}
+
+    @staticmethod
+    def _not_armed(name: str, runner) -> dict | None:
+        """The refusal of a setpoint or a profile while disarmed: arming never moves the brake,
+        a setpoint waits for no one."""
         state = runner.safety.state
-        if name == "arm":
-            if state is LoopState.ARMED:
-                return {"ok": True, "state": "armed", "message": "already armed"}
-            why = runner.arm(now_s)
-            return {"ok": why is None, **({"error": f"cannot arm: {why}"} if why else
-                                          {"state": "armed", "setpoint_n": 0.0})}
-        if name == "reset":
-            if not runner.reset_fault(now_s):
-                return {"ok": False, "error": f"no latched fault (state {runner.safety.state.value})"}
-            runner.driver.reset_faults()  # and the driver board's own latch
-            return {"ok": True, "state": runner.safety.state.value}
-        if name in ("setpoint", "run") and state is not LoopState.ARMED:
-            # arming never moves the brake: a setpoint waits for no one
-            return {"ok": False, "error": f"{name} refused: the loop is {state.value}; arm first "
-                                          "(after arm the setpoint is 0 N until one is sent)"}
-        if name == "setpoint":
-            self.source.hold(cmd.value)
-            runner.event(now_s, INFO, "setpoint", f"setpoint {cmd.value!r} N")
-            return {"ok": True, "setpoint_n": cmd.value}
-        if name == "run":
-            self.source.start(cmd.profile, t_run)
-            runner.event(now_s, INFO, "profile", f"profile {cmd.profile.name} started ({cmd.profile.duration_s:g} s)")
-            return {"ok": True, "profile": cmd.profile.name, "duration_s": cmd.profile.duration_s}
-        if name == "stop":
-            self.source.cancel()
-            runner.event(now_s, INFO, "profile", "stopped: setpoint 0 N")
-            return {"ok": True, "setpoint_n": 0.0}
-        if name in ("set", "gains"):
-            changes = cmd.controller if name == "gains" else {cmd.key.split(".", 1)[1]: float(cmd.value)}
-            try:  # the whole section's own rules still hold (limits ordered, tf with forward Euler, ...)
-                params = runner.pid.params.updated(changes)
-            except ControllerChangeError as exc:
-                return {"ok": False, "error": f"{name} refused: {exc}"}
-            runner.retune_bumpless(params)
-            # the next log file's config metadata shows the effective values, exactly
-            self.raw = copy.deepcopy(self.raw)
-            self.raw.setdefault("controller", {}).update(changes)
-            text = ", ".join(f"controller.{k} = {v!r}" for k, v in changes.items())
-            runner.event(now_s, WARNING, name, text)
-            return {"ok": True, **{f"controller.{k}": v for k, v in changes.items()}}
-        return {"ok": False, "error": f"unknown command {name}"}
+        if state is LoopState.ARMED:
+            return None
+        return {"ok": False, "error": f"{name} refused: the loop is {state.value}; arm first "
+                                      "(after arm the setpoint is 0 N until one is sent)"}
+
+    def _setpoint(self, cmd, runner, now_s) -> dict:
+        refused = self._not_armed(cmd.name, runner)
+        if refused is not None:
+            return refused
+        self.source.hold(cmd.value)
+        runner.event(now_s, INFO, "setpoint", f"setpoint {cmd.value!r} N")
+        return {"ok": True, "setpoint_n": cmd.value}
+
+    def _run(self, cmd, runner, now_s) -> dict:
+        refused = self._not_armed(cmd.name, runner)
+        if refused is not None:
+            return refused
+        self.source.start(cmd.profile, now_s - runner.start_s)
+        runner.event(now_s, INFO, "profile", f"profile {cmd.profile.name} started ({cmd.profile.duration_s:g} s)")
+        return {"ok": True, "profile": cmd.profile.name, "duration_s": cmd.profile.duration_s}
+
+    def _stop(self, _cmd, runner, now_s) -> dict:
+        self.source.cancel()
+        runner.event(now_s, INFO, "profile", "stopped: setpoint 0 N")
+        return {"ok": True, "setpoint_n": 0.0}
+
+    def _retune(self, cmd, runner, now_s) -> dict:
+        """set (one key) and gains (a controller section): merged, bumpless."""
+        name = cmd.name
+        changes = cmd.controller if name == "gains" else {cmd.key.split(".", 1)[1]: float(cmd.value)}
+        try:  # the whole section's own rules still hold (limits ordered, tf with forward Euler, ...)
+            params = runner.pid.params.updated(changes)
+        except ControllerChangeError as exc:
+            return {"ok": False, "error": f"{name} refused: {exc}"}
+        runner.retune_bumpless(params)
+        # the next log file's config metadata shows the effective values, exactly
+        self.raw = copy.deepcopy(self.raw)
+        self.raw.setdefault("controller", {}).update(changes)
+        text = ", ".join(f"controller.{k} = {v!r}" for k, v in changes.items())
+        runner.event(now_s, WARNING, name, text)
+        return {"ok": True, **{f"controller.{k}": v for k, v in changes.items()}}
+
+    #: every command of ``COMMANDS`` (ewbd/service/protocol.py) is in exactly one of these tables
+    #: (tests/test_serve.py): answered in the server's thread, or applied by the loop's
+    IN_SERVER = {"status": _status, "estop": _estop, "disarm": _disarm, "log_rotate": _log_rotate}
+    IN_LOOP = {"arm": _arm, "reset": _reset, "setpoint": _setpoint, "run": _run, "stop": _stop,
+               "set": _retune, "gains": _retune}
 
     def _report_previous_exit(self) -> None:
         """Why the previous instance ended, into the log and the journal at the first tick: the

@@ -108,7 +108,7 @@ def plot(path_a: str, path_b: str, path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ewbd.tools.plotting import save_figure
+    from ewbd.tools.plotting import finish_figure
     from ewbd.metrics import find_steps
     fig, ax = plt.subplots(4, 1, sharex=True, figsize=(10, 9), constrained_layout=True)
     for tag, p, colour in (("A", path_a, "tab:blue"), ("B", path_b, "tab:orange")):
@@ -127,10 +127,7 @@ def plot(path_a: str, path_b: str, path: str | Path) -> None:
     ax[2].set_ylabel("current [A]")
     ax[3].set_ylabel("motor speed [rad/s]")
     ax[3].set_xlabel("time since the first step [s]")
-    for a_ in ax:
-        a_.grid(True, alpha=0.3)
-    fig.suptitle(f"ewbd: {Path(path_a).name} (A) vs {Path(path_b).name} (B)")
-    save_figure(fig, path)
+    finish_figure(fig, ax, path, f"ewbd: {Path(path_a).name} (A) vs {Path(path_b).name} (B)")
 
 
 def cmd_compare(args) -> int:

@@ -47,12 +47,12 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
+from ewbd.errors import EwbdError
+from ewbd.tools.outputs import add_output_arguments, check_write_path, write_text
 from ewbd.tools.plotting import save_figure
-from ewbd.errors import EwbdError, LogPathError
 
 FIT_FRACTION = 0.7
 IDENTIFIABLE_REL_STDERR = 0.25
@@ -101,15 +101,13 @@ def _meta_config(log) -> dict:
 
 def extract(log, path: str, model: str) -> Record:
     """The armed experiment of ``log`` as a Record, or IdentifyError naming what is missing."""
-    need = {"/ewb/control": ["voltage_cmd_v", "loop_state"], "/ewb/telemetry": ["current_a", "encoder_angle_rad"],
+    kind = MODELS[model]
+    need = {"/ewb/control": ["voltage_cmd_v", "loop_state"], "/ewb/telemetry": list(kind.telemetry),
             "/ewb/loop": ["tick"]}
-    if model == "full":
-        need["/ewb/telemetry"].append("force_n")
     missing = [f"{t}.{f}" for t, fs in need.items() for f in fs
                if t not in log.topics or f not in log.topics[t].fields]
     if missing:
-        raise IdentifyError(f"log {path}: missing channels {', '.join(missing)} (identify needs the voltage "
-                            "command, current and encoder angle" + (" and force" if model == "full" else "") + ")")
+        raise IdentifyError(f"log {path}: missing channels {', '.join(missing)} (identify needs {kind.needs})")
     ctl, tel, lp = log["/ewb/control"], log["/ewb/telemetry"], log["/ewb/loop"]
     n = min(len(ctl), len(tel), len(lp))
     meta = log.metadata.get("config", {})
@@ -146,14 +144,7 @@ def extract(log, path: str, model: str) -> Record:
     for name, arr in (("current_a", rec.i_a), ("encoder_angle_rad", rec.theta_rad)):
         if np.all(np.isnan(arr)) or np.nanstd(arr) == 0:
             raise IdentifyError(f"log {path}: /ewb/telemetry.{name} never changes: no response to identify from")
-    fmax = np.nanmax(np.abs(rec.force_n)) if not np.all(np.isnan(rec.force_n)) else 0.0
-    if model == "motor" and fmax > MAX_FREE_FORCE_N:
-        raise IdentifyError(f"log {path}: the load cell read up to {fmax:.0f} N: the pad was on the disc; the motor "
-                            "model needs the wedge off it (plant.air_gap_enabled, ident-* motor experiments) or "
-                            "use --model full")
-    if model == "full" and fmax <= MAX_FREE_FORCE_N:
-        raise IdentifyError(f"log {path}: the load cell never exceeded {MAX_FREE_FORCE_N:g} N: no contact, "
-                            "--model full needs the pad on the disc (use --model motor)")
+    kind.check_contact(path, np.nanmax(np.abs(rec.force_n)) if not np.all(np.isnan(rec.force_n)) else 0.0)
     return rec
 
 
@@ -170,38 +161,87 @@ def _on_the_plant_grid(log, n: int, idx: np.ndarray, dt: float, profile: str, ba
     clock); the sample is the state after them. On
     the model backend this is exactly one period per tick with the previous tick's command.
     """
-    ctl, tel, lp = log["/ewb/control"], log["/ewb/telemetry"], log["/ewb/loop"]
-    t_cmd = np.asarray(ctl.log_time[:n], dtype=np.int64)
-    late = np.nan_to_num(np.asarray(lp["lateness_us"][:n], dtype=float)) if "lateness_us" in lp.fields else 0.0
-    comp = np.nan_to_num(np.asarray(lp["compute_us"][:n], dtype=float)) if "compute_us" in lp.fields else 0.0
-    if log.metadata.get("config", {}).get("fast") == "True":
-        send_ns = t_cmd + 1  # a simulated clock: the command leaves at its deadline (compute is wall time)
-    else:
-        send_ns = t_cmd + np.round((late + comp) * 1e3).astype(np.int64)
-    volts = np.asarray(ctl["voltage_cmd_v"][:n], dtype=float)
-    if "output_enabled" in ctl.fields:
-        volts = np.where(np.asarray(ctl["output_enabled"][:n], dtype=bool), volts, 0.0)
-    order = np.argsort(send_ns, kind="stable")
-    send_ns, volts = send_ns[order], volts[order]
+    tel = log["/ewb/telemetry"]
     # the distinct samples of the armed stretch (a tick without a new frame repeats the old one)
     t_s_all = np.asarray(tel.publish_time[:n], dtype=np.int64)
-    lo_i, hi_i = idx[0], idx[-1]
-    sel = np.arange(lo_i, hi_i + 1)
+    sel = np.arange(idx[0], idx[-1] + 1)
     t_smp, first = np.unique(t_s_all[sel], return_index=True)
     rows = sel[first]
     counter = (np.asarray(tel["telemetry_alive_counter"][:n], dtype=np.int64)[rows]
                if "telemetry_alive_counter" in tel.fields else np.full(len(rows), -1))
-    # deadline grid of the driver: its on-time steps are the early edge of the sample times' phase
+    grid = _driver_steps(t_smp, counter, dt)
+    u = _held_commands(grid, t_smp, _CommandsSent.of(log, n), dt)
+    rows, k_idx = rows[grid.keep], grid.k_idx[grid.keep]
+    m = len(u)
+
+    def col(f: str) -> np.ndarray:
+        out = np.full(m, np.nan)
+        if f in tel.fields:
+            out[k_idx] = np.asarray(tel[f][:n], dtype=float)[rows]
+        return out
+    return Record(dt, np.arange(m) * dt, u, col("current_a"), col("encoder_angle_rad"), col("force_n"),
+                  profile, backend)
+
+
+@dataclass(frozen=True)
+class _CommandsSent:
+    """The voltage commands of the log (0 V where the output was off) in the order they left the PC."""
+
+    send_ns: np.ndarray
+    volts: np.ndarray
+
+    @classmethod
+    def of(cls, log, n: int) -> _CommandsSent:
+        ctl, lp = log["/ewb/control"], log["/ewb/loop"]
+        t_cmd = np.asarray(ctl.log_time[:n], dtype=np.int64)
+        late = np.nan_to_num(np.asarray(lp["lateness_us"][:n], dtype=float)) if "lateness_us" in lp.fields else 0.0
+        comp = np.nan_to_num(np.asarray(lp["compute_us"][:n], dtype=float)) if "compute_us" in lp.fields else 0.0
+        if log.metadata.get("config", {}).get("fast") == "True":
+            send_ns = t_cmd + 1  # a simulated clock: the command leaves at its deadline (compute is wall time)
+        else:
+            send_ns = t_cmd + np.round((late + comp) * 1e3).astype(np.int64)
+        volts = np.asarray(ctl["voltage_cmd_v"][:n], dtype=float)
+        if "output_enabled" in ctl.fields:
+            volts = np.where(np.asarray(ctl["output_enabled"][:n], dtype=bool), volts, 0.0)
+        order = np.argsort(send_ns, kind="stable")
+        return cls(send_ns[order], volts[order])
+
+    def at(self, t_ns) -> np.ndarray:
+        """The newest command sent before ``t_ns``."""
+        i = np.searchsorted(self.send_ns, t_ns, side="left") - 1
+        return np.where(i >= 0, self.volts[np.clip(i, 0, None)], 0.0)
+
+
+@dataclass(frozen=True)
+class _DriverSteps:
+    """Which period each telemetry sample closes: ``d`` the deadline index of each sample, ``keep``
+    the samples that are a new step, ``gap`` the frames between steps (0: no bus counter), and the
+    phase of the deadline grid (``edge``) and the typical lateness of an on-time step (``lat``),
+    both in periods."""
+
+    d: np.ndarray
+    keep: np.ndarray
+    gap: np.ndarray
+    edge: float
+    lat: float
+
+    @property
+    def k_idx(self) -> np.ndarray:
+        return self.d - self.d[0]
+
+
+def _driver_steps(t_smp: np.ndarray, counter: np.ndarray, dt: float) -> _DriverSteps:
+    """The deadline grid of the driver: its on-time steps are the early edge of the sample times' phase."""
     t_rel = (t_smp - t_smp[0]) * 1e-9 / dt
     wrapped = (t_rel + 0.5) % 1.0 - 0.5
     edge = float(np.percentile(wrapped, 1))
     lat = float(np.median(wrapped)) - edge          # typical lateness of an on-time step (periods)
     d_t = np.floor(t_rel - edge + 1e-3).astype(np.int64)  # the latest deadline at or before each sample
-    d = np.empty(len(rows), np.int64)
+    d = np.empty(len(t_smp), np.int64)
     d[0] = d_t[0]
-    keep = np.ones(len(rows), bool)
-    gap = np.zeros(len(rows), np.int64)
-    for j in range(1, len(rows)):
+    keep = np.ones(len(t_smp), bool)
+    gap = np.zeros(len(t_smp), np.int64)
+    for j in range(1, len(t_smp)):
         prev = d[j - 1]
         if counter[j] >= 0 and counter[j - 1] >= 0:
             g = int((counter[j] - counter[j - 1]) % 16)
@@ -218,30 +258,21 @@ def _on_the_plant_grid(log, n: int, idx: np.ndarray, dt: float, profile: str, ba
             gap[j] = 0
         if d[j] <= prev:
             keep[j], d[j] = False, prev
-    k_idx = d - d[0]
-    m = int(k_idx[keep][-1]) + 1
-    u = np.zeros(m)
+    return _DriverSteps(d, keep, gap, edge, lat)
 
-    def cmd_at(t_ns) -> np.ndarray:
-        """The newest command sent before ``t_ns``."""
-        i = np.searchsorted(send_ns, t_ns, side="left") - 1
-        return np.where(i >= 0, volts[np.clip(i, 0, None)], 0.0)
-    kk, tt, gg = k_idx[keep], t_smp[keep], gap[keep]
+
+def _held_commands(grid: _DriverSteps, t_smp: np.ndarray, sent: _CommandsSent, dt: float) -> np.ndarray:
+    """The voltage held over each period of the grid, up to the last kept sample."""
+    kk, tt, gg = grid.k_idx[grid.keep], t_smp[grid.keep], grid.gap[grid.keep]
+    u = np.zeros(int(kk[-1]) + 1)
     for a, b, t_j, g in zip(kk[:-1], kk[1:], tt[1:], gg[1:]):
         if g == 1:   # one step of the driver (catching up if it was late): the command it had then
-            u[a:b] = cmd_at(np.array([t_j]))[0]
+            u[a:b] = sent.at(np.array([t_j]))[0]
         else:        # steps on time at their deadlines (+ the typical lateness), the last one at t_j
             q = np.arange(a + 1, b + 1)
-            when = t_smp[0] + np.round((q + d[0] + edge + lat) * dt * 1e9).astype(np.int64)
-            u[a:b] = cmd_at(np.minimum(when, t_j))
-    rows, k_idx = rows[keep], kk
-    def col(f: str) -> np.ndarray:
-        out = np.full(m, np.nan)
-        if f in tel.fields:
-            out[k_idx] = np.asarray(tel[f][:n], dtype=float)[rows]
-        return out
-    return Record(dt, np.arange(m) * dt, u, col("current_a"), col("encoder_angle_rad"), col("force_n"),
-                  profile, backend)
+            when = t_smp[0] + np.round((q + grid.d[0] + grid.edge + grid.lat) * dt * 1e9).astype(np.int64)
+            u[a:b] = sent.at(np.minimum(when, t_j))
+    return u
 
 
 # ------------------------------------------------------------------ the model
@@ -287,7 +318,7 @@ def simulate(p: dict, u: np.ndarray, dt: float, theta0: float) -> np.ndarray:
     return out
 
 
-# ------------------------------------------------------------------ the fit
+# ------------------------------------------------------------------ fit helpers
 _MOTOR_NAMES = ("R", "L", "Ke", "k", "d")
 
 
@@ -315,7 +346,7 @@ def _jacobian(resid, x: np.ndarray, r0: np.ndarray, lo: list[float], hi: list[fl
     gets a zero column, so it drops out of the covariance instead of distorting it."""
     J = np.zeros((len(r0), len(x)))
     for j in range(len(x)):
-        h = 1e-6 * max(1.0, abs(x[j])) if np.isfinite(lo[j]) and lo[j] < -1e8 else 1e-5 * max(1.0, abs(x[j]))
+        h = 1e-5 * max(1.0, abs(x[j]))
         up, dn = x.copy(), x.copy()
         up[j] = min(x[j] + h, hi[j])
         dn[j] = max(x[j] - h, lo[j])
@@ -388,26 +419,200 @@ def _speed(theta: np.ndarray, dt: float, at: np.ndarray | None = None) -> np.nda
     return w
 
 
-def fit(rec: Record, model: str = "motor", geometry: dict | None = None) -> dict:
-    """Estimates (config keys), standard errors, identifiability, VAF on the held-out segment."""
-    from scipy.optimize import least_squares
-    ref = _reference()
-    names = list(_MOTOR_NAMES)
-    x0 = [math.log(ref[n]) for n in names]
-    theta0 = float(rec.theta_rad[~np.isnan(rec.theta_rad)][0])
-    if model == "full":
-        # static gain force/angle and the load spring: start from a least-squares line and the reference
+# ------------------------------------------------------------------ the model kinds (--model)
+@dataclass(frozen=True)
+class Parameter:
+    """One unknown of the fit, in the fit's coordinates (a logarithm for a physical parameter)."""
+
+    name: str
+    start: float
+    lo: float
+    hi: float
+
+
+def _log_parameter(name: str, value: float) -> Parameter:
+    """A positive physical parameter, fitted as its logarithm, within a factor e^8 of its start."""
+    x0 = math.log(value)
+    return Parameter(name, x0, x0 - 8.0, x0 + 8.0)
+
+
+class ParameterVector:
+    """The fit's vector: the log-parameters first, then the nuisance parameters (as they are)."""
+
+    def __init__(self, log: tuple[Parameter, ...], nuisance: tuple[Parameter, ...]):
+        self.log, self.nuisance = log, nuisance
+        every = log + nuisance
+        self.names = [q.name for q in every]
+        self.x0 = [q.start for q in every]
+        self.lo, self.hi = [q.lo for q in every], [q.hi for q in every]
+
+    def values(self, x: np.ndarray) -> dict[str, float]:
+        """The model's parameters at the fit's vector ``x`` (the log-parameters exponentiated)."""
+        n_log = len(self.log)
+        return {n: (math.exp(v) if i < n_log else v) for i, (n, v) in enumerate(zip(self.names, x))}
+
+
+@dataclass
+class Quantities:
+    """Config-key quantities, each a product of powers of the fitted log-parameters
+    (key -> (value, {parameter: power})), with the assumptions they rest on and the keys the
+    model cannot observe at all."""
+
+    values: dict[str, tuple[float, dict[str, float]]]
+    assumptions: list[str]
+    not_observable: list[str]
+
+
+class MotorModel:
+    """``--model motor``: the DC motor with the wedge off the disc, seen in current and speed."""
+
+    name = "motor"
+    telemetry = ("current_a", "encoder_angle_rad")
+    needs = "the voltage command, current and encoder angle"
+    channels = ("current", "speed")  # measured and predicted, in this order
+
+    def check_contact(self, path: str, max_force_n: float) -> None:
+        if max_force_n > MAX_FREE_FORCE_N:
+            raise IdentifyError(f"log {path}: the load cell read up to {max_force_n:.0f} N: the pad was on the disc; "
+                                "the motor model needs the wedge off it (plant.air_gap_enabled, ident-* motor "
+                                "experiments) or use --model full")
+
+    def parameters(self, rec: Record, theta0: float) -> ParameterVector:
+        """Started from the shipped reference values (never the log's own config: on the model, the truth).
+        Nuisance parameters: the input delay and the current-sensor offset."""
+        ref = _reference()
+        return ParameterVector(tuple(_log_parameter(n, ref[n]) for n in _MOTOR_NAMES),
+                               (Parameter("tau", 0.5 * rec.dt_s, 0.0, 4.0 * rec.dt_s),
+                                Parameter("i_off", 0.0, -np.inf, np.inf)))
+
+    def measured(self, rec: Record, w_meas: np.ndarray) -> list[np.ndarray]:
+        return [rec.i_a, w_meas]
+
+    def predicted(self, p: dict[str, float], states: np.ndarray, rec: Record, theta0: float,
+                  measured_at: np.ndarray) -> list[np.ndarray]:
+        """The channels of ``measured`` from the simulated states [i, w, theta]."""
+        return [states[:, 0] + p["i_off"], _speed(states[:, 2], rec.dt_s, measured_at)]
+
+    def quantities(self, p: dict[str, float], geometry: dict | None) -> Quantities:
+        return Quantities(
+            {"R_m": (p["R"], {"R": 1}), "L_m": (p["L"], {"L": 1}), "K_e": (p["Ke"], {"Ke": 1}),
+             "K_t": (p["Ke"], {"Ke": 1}),                                         # K_t = K_e (assumption)
+             "J_m": (p["Ke"] / p["k"], {"Ke": 1, "k": -1}),
+             "D_m": (p["d"] * p["Ke"] / p["k"], {"d": 1, "Ke": 1, "k": -1})},
+            ["K_t = K_e: an ideal motor in SI units (the reference's 0.0156 vs 0.0158 differ by 1.3 %); "
+             "J_m and D_m follow from K_t/J_m and D_m/J_m under it",
+             "viscous friction only (no Coulomb term), linear motor, voltage held over each period (ZOH)"],
+            [])
+
+
+class FullModel(MotorModel):
+    """``--model full``: the motor with the pad on the disc, the load spring k_theta on the shaft and
+    the force following the angle statically (F = g theta), seen also in the load cell."""
+
+    name = "full"
+    telemetry = MotorModel.telemetry + ("force_n",)
+    needs = MotorModel.needs + " and force"
+    channels = MotorModel.channels + ("force",)
+
+    def check_contact(self, path: str, max_force_n: float) -> None:
+        if max_force_n <= MAX_FREE_FORCE_N:
+            raise IdentifyError(f"log {path}: the load cell never exceeded {MAX_FREE_FORCE_N:g} N: no contact, "
+                                "--model full needs the pad on the disc (use --model motor)")
+
+    def parameters(self, rec: Record, theta0: float) -> ParameterVector:
+        """The motor's, then the load spring (from the reference) and the static gain force/angle
+        (from a least-squares line); the load-cell offset as one more nuisance parameter."""
+        motor = super().parameters(rec, theta0)
         ok = ~np.isnan(rec.force_n) & ~np.isnan(rec.theta_rad)
         g0 = float(np.polyfit(rec.theta_rad[ok] - theta0, rec.force_n[ok], 1)[0])
-        names += ["kth", "g"]
-        x0 += [math.log(max(_reference_kth(), 1e-6)), math.log(max(g0, 1e-6))]
-    n_log = len(names)
-    # nuisance parameters: input delay, current-sensor offset, encoder offset (the encoder floors
-    # to whole counts: on average half a count below the angle), load-cell offset
-    names += ["tau", "i_off"] + (["f_off"] if model == "full" else [])
-    x0 += [0.5 * rec.dt_s, 0.0] + ([0.0] if model == "full" else [])
-    lo = [v - 8.0 for v in x0[:n_log]] + [0.0, -np.inf] + ([-np.inf] if model == "full" else [])
-    hi = [v + 8.0 for v in x0[:n_log]] + [4.0 * rec.dt_s, np.inf] + ([np.inf] if model == "full" else [])
+        return ParameterVector(motor.log + (_log_parameter("kth", max(_reference_kth(), 1e-6)),
+                                            _log_parameter("g", max(g0, 1e-6))),
+                               motor.nuisance + (Parameter("f_off", 0.0, -np.inf, np.inf),))
+
+    def measured(self, rec: Record, w_meas: np.ndarray) -> list[np.ndarray]:
+        return super().measured(rec, w_meas) + [rec.force_n]
+
+    def predicted(self, p: dict[str, float], states: np.ndarray, rec: Record, theta0: float,
+                  measured_at: np.ndarray) -> list[np.ndarray]:
+        return (super().predicted(p, states, rec, theta0, measured_at)
+                + [p["g"] * (states[:, 2] - theta0) + p["f_off"]])
+
+    def quantities(self, p: dict[str, float], geometry: dict | None) -> Quantities:
+        q = super().quantities(p, geometry)
+        geo = geometry or geometry_of(_reference_plant())
+        # g = K_cal t a3 a4 * s (s: the series factor of screw and wedge springs, ~0.998 at the reference)
+        kcal = p["g"] / geo["g_per_kcal"]
+        q.values["K_cal"] = (kcal, {"g": 1})
+        # k_theta J = a3^2 a4^2 series |kw| / eta with kw = K_cal t (mu - t) at the configured mu
+        eta = geo["a3a4_sq"] * kcal * geo["t"] * (geo["t"] - geo["mu"]) / (p["kth"] * p["Ke"] / p["k"])
+        q.values["eta"] = (eta, {"g": 1, "kth": -1, "Ke": -1, "k": 1})
+        q.assumptions.append(f"mu = {geo['mu']:g} (configured): the screw efficiency follows from the load spring "
+                             "and K_t = K_e (the motor sees k_theta J_m: eta inherits J_m's assumption); the screw mode (~8 kHz) is above the loop rate, so K_a and D_a are not "
+                             "observable; quasi-static force F = g theta")
+        q.not_observable += [KEYS["K_a"], KEYS["D_a"]]
+        return q
+
+
+MODELS: dict[str, MotorModel] = {"motor": MotorModel(), "full": FullModel()}
+
+
+# ------------------------------------------------------------------ the fit
+class OutputError:
+    """The weighted output-error residual of one model on the fit segment of one record.
+
+    Channels: current and encoder speed (between consecutive samples, measured and simulated
+    alike; for --model full also the force). The speed, not the angle, because an input the log
+    cannot reconstruct exactly (a bus stall) leaves a transient error in the speed but a
+    permanent offset in its integral. Each channel is divided by ``scale``: its spread at first,
+    then its own residual RMS (``reweight``)."""
+
+    def __init__(self, kind: MotorModel, rec: Record, params: ParameterVector, theta0: float, n_fit: int):
+        self.kind, self.rec, self.params, self.theta0 = kind, rec, params, theta0
+        fit_mask = np.zeros(len(rec.u_v), bool)
+        fit_mask[:n_fit] = True
+        self.measured_at = np.flatnonzero(~np.isnan(rec.theta_rad))
+        self.w_meas = _speed(rec.theta_rad, rec.dt_s)
+        self.data = kind.measured(rec, self.w_meas)
+        self.valid = [fit_mask & ~np.isnan(y) for y in self.data]
+        self.scale = [float(np.nanstd(y[v])) or 1.0 for y, v in zip(self.data, self.valid)]
+
+    def predict(self, x: np.ndarray) -> list[np.ndarray]:
+        """The measured channels as the model simulates them over the whole record."""
+        p = self.params.values(x)
+        states = simulate(p, self.rec.u_v, self.rec.dt_s, self.theta0)
+        return self.kind.predicted(p, states, self.rec, self.theta0, self.measured_at)
+
+    def residual(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate([(y[v] - yh[v]) / sc
+                               for y, yh, v, sc in zip(self.data, self.predict(x), self.valid, self.scale)])
+
+    def reweight(self, x: np.ndarray) -> None:
+        """Each channel by its own residual RMS at ``x`` (approximately maximum likelihood)."""
+        self.scale = [float(np.sqrt(np.mean((y[v] - yh[v]) ** 2))) or 1.0
+                      for y, yh, v in zip(self.data, self.predict(x), self.valid)]
+
+    def solve(self) -> tuple[np.ndarray, np.ndarray]:
+        """The optimum and its residual: two weighted solves, each followed by a re-weighting, then the last."""
+        from scipy.optimize import least_squares
+        bounds = (self.params.lo, self.params.hi)
+        x = np.array(self.params.x0, float)
+        for _ in range(2):
+            x = least_squares(self.residual, x, bounds=bounds, x_scale="jac", method="trf", max_nfev=400).x
+            self.reweight(x)
+        sol = least_squares(self.residual, x, bounds=bounds, x_scale="jac", method="trf", max_nfev=400)
+        return sol.x, sol.fun
+
+    def covariance(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """Sandwich covariance of the fit's vector at the optimum (inf where it cannot be formed)."""
+        J = _jacobian(self.residual, x, r, self.params.lo, self.params.hi)
+        try:
+            return _hac_covariance(J, r, self.valid, len(self.rec.u_v))
+        except np.linalg.LinAlgError:
+            return np.full((len(x), len(x)), np.inf)
+
+
+def _fit_samples(rec: Record) -> int:
+    """The length of the fit segment (the first FIT_FRACTION); both segments must be excited."""
     n_fit = int(len(rec.u_v) * FIT_FRACTION)
     for seg, part in (("fit", rec.u_v[:n_fit]), ("validation", rec.u_v[n_fit:])):
         if np.std(part) < MIN_VOLTAGE_STD_V:
@@ -415,123 +620,68 @@ def fit(rec: Record, model: str = "motor", geometry: dict | None = None) -> dict
                                 f"{100 * (FIT_FRACTION if seg == 'fit' else 1 - FIT_FRACTION):.0f} % of the "
                                 f"experiment) has no excitation (voltage std {np.std(part):.2g} V): use an "
                                 "experiment that excites the whole record")
-    fit_mask = np.zeros(len(rec.u_v), bool)
-    fit_mask[:n_fit] = True
-    # current and encoder speed (between consecutive samples, measured and simulated alike): the
-    # speed, not the angle, because an input the log cannot reconstruct exactly (a bus stall)
-    # leaves a transient error in the speed but a permanent offset in its integral
-    measured = np.flatnonzero(~np.isnan(rec.theta_rad))
-    w_meas = _speed(rec.theta_rad, rec.dt_s)
-    chans = [("i", rec.i_a), ("w", w_meas)] + ([("force", rec.force_n)] if model == "full" else [])
-    valid = [fit_mask & ~np.isnan(y) for _, y in chans]
-    scale = [float(np.nanstd(y[v])) or 1.0 for (_, y), v in zip(chans, valid)]
+    return n_fit
 
-    def params(x):
-        p = {n: (math.exp(v) if i < n_log else v) for i, (n, v) in enumerate(zip(names, x))}
-        return p
 
-    def predict(x):
-        p = params(x)
-        s = simulate(p, rec.u_v, rec.dt_s, theta0)
-        preds = [s[:, 0] + p["i_off"], _speed(s[:, 2], rec.dt_s, measured)]
-        if model == "full":
-            preds.append(p["g"] * (s[:, 2] - theta0) + p["f_off"])
-        return preds, s
-
-    def resid(x):
-        preds, _ = predict(x)
-        return np.concatenate([(y[v] - yh[v]) / sc for (_, y), yh, v, sc in zip(chans, preds, valid, scale)])
-
-    x = np.array(x0, float)
-    for _ in range(2):  # then re-weight each channel by its own residual RMS (approximate ML)
-        sol = least_squares(resid, x, bounds=(lo, hi), x_scale="jac", method="trf", max_nfev=400)
-        x = sol.x
-        preds, _ = predict(x)
-        scale = [float(np.sqrt(np.mean((y[v] - yh[v]) ** 2))) or 1.0
-                 for (_, y), yh, v in zip(chans, preds, valid)]
-    sol = least_squares(resid, x, bounds=(lo, hi), x_scale="jac", method="trf", max_nfev=400)
-    x = sol.x
-    r = sol.fun
-    Jm = _jacobian(resid, x, r, lo, hi)
-    try:
-        cov = _hac_covariance(Jm, r, valid, len(rec.u_v))
-    except np.linalg.LinAlgError:
-        cov = np.full((len(x), len(x)), np.inf)
+def _estimates(q: Quantities, params: ParameterVector, x: np.ndarray,
+               cov: np.ndarray) -> tuple[dict[str, dict[str, float]], list[str]]:
+    """Each quantity with its standard error (delta method on the log-parameters), or its key in
+    the not-identifiable list (after the keys the model cannot observe)."""
+    lo, hi, n_log = params.lo, params.hi, len(params.log)
     at_bound = [i < n_log and (abs(x[i] - lo[i]) < 1e-3 or abs(x[i] - hi[i]) < 1e-3) for i in range(len(x))]
-    ix = {n: i for i, n in enumerate(names)}
-
-    def log_se(combo: dict[str, float]) -> float:
-        """stderr of sum(c * log p) (delta method on the log-parameters)."""
+    ix = {n: i for i, n in enumerate(params.names)}
+    not_ident = list(q.not_observable)
+    estimates: dict[str, dict[str, float]] = {}
+    for name, (value, combo) in q.values.items():
         c = np.zeros(len(x))
         for n, w in combo.items():
             c[ix[n]] = w
-        return float(math.sqrt(max(c @ cov @ c, 0.0)))
-
-    p = params(x)
-    # config-key quantities as products of powers of the fitted log-parameters
-    quantities = {
-        "R_m": (p["R"], {"R": 1}), "L_m": (p["L"], {"L": 1}), "K_e": (p["Ke"], {"Ke": 1}),
-        "K_t": (p["Ke"], {"Ke": 1}),                                         # K_t = K_e (assumption)
-        "J_m": (p["Ke"] / p["k"], {"Ke": 1, "k": -1}),
-        "D_m": (p["d"] * p["Ke"] / p["k"], {"d": 1, "Ke": 1, "k": -1}),
-    }
-    depends = {"R_m": ["R"], "L_m": ["L"], "K_e": ["Ke"], "K_t": ["Ke"], "J_m": ["Ke", "k"], "D_m": ["d", "Ke", "k"]}
-    assumptions = [
-        "K_t = K_e: an ideal motor in SI units (the reference's 0.0156 vs 0.0158 differ by 1.3 %); "
-        "J_m and D_m follow from K_t/J_m and D_m/J_m under it",
-        "viscous friction only (no Coulomb term), linear motor, voltage held over each period (ZOH)",
-    ]
-    not_ident: list[str] = []
-    if model == "full":
-        geo = geometry or geometry_of(_reference_plant())
-        # g = K_cal t a3 a4 * s (s: the series factor of screw and wedge springs, ~0.998 at the reference)
-        quantities["K_cal"] = (p["g"] / geo["g_per_kcal"], {"g": 1})
-        depends["K_cal"] = ["g"]
-        # k_theta J = a3^2 a4^2 series |kw| / eta with kw = K_cal t (mu - t) at the configured mu
-        kcal = quantities["K_cal"][0]
-        eta = geo["a3a4_sq"] * kcal * geo["t"] * (geo["t"] - geo["mu"]) / (p["kth"] * p["Ke"] / p["k"])
-        quantities["eta"] = (eta, {"g": 1, "kth": -1, "Ke": -1, "k": 1})
-        depends["eta"] = ["g", "kth", "Ke", "k"]
-        assumptions.append(f"mu = {geo['mu']:g} (configured): the screw efficiency follows from the load spring "
-                           "and K_t = K_e (the motor sees k_theta J_m: eta inherits J_m's assumption); the screw mode (~8 kHz) is above the loop rate, so K_a and D_a are not "
-                           "observable; quasi-static force F = g theta")
-        not_ident += [KEYS["K_a"], KEYS["D_a"]]
-    estimates: dict[str, dict[str, float]] = {}
-    for name, (value, combo) in quantities.items():
-        se_rel = log_se(combo)
-        bad = any(at_bound[ix[n]] for n in depends[name]) or not math.isfinite(se_rel) \
-            or se_rel > IDENTIFIABLE_REL_STDERR
-        if bad:
+        se_rel = float(math.sqrt(max(c @ cov @ c, 0.0)))  # stderr of sum(c * log p)
+        if any(at_bound[ix[n]] for n in combo) or not math.isfinite(se_rel) or se_rel > IDENTIFIABLE_REL_STDERR:
             not_ident.append(KEYS[name])
         else:
             estimates[KEYS[name]] = {"value": float(value), "stderr": float(value * se_rel)}
+    return estimates, not_ident
+
+
+def fit(rec: Record, model: str = "motor", geometry: dict | None = None) -> dict:
+    """Estimates (config keys), standard errors, identifiability, VAF on the held-out segment."""
+    kind = MODELS[model]
+    theta0 = float(rec.theta_rad[~np.isnan(rec.theta_rad)][0])
+    params = kind.parameters(rec, theta0)
+    n_fit = _fit_samples(rec)
+    problem = OutputError(kind, rec, params, theta0, n_fit)
+    x, r = problem.solve()
+    p = params.values(x)
+    q = kind.quantities(p, geometry)
+    estimates, not_ident = _estimates(q, params, x, problem.covariance(x, r))
     # validation: simulate the whole record, score the part the fit did not use
-    preds, s = predict(x)
+    preds = problem.predict(x)
     val = np.zeros(len(rec.u_v), bool)
     val[n_fit:] = True
-    vaf_i = _vaf(np.where(val, rec.i_a, np.nan), np.where(val, preds[0], np.nan))
-    w_sim = preds[1]
-    vaf_w = _vaf(np.where(val, w_meas, np.nan), np.where(val, w_sim, np.nan))
-    vafs = {"current": vaf_i, "speed": vaf_w}
-    if model == "full":
-        vafs["force"] = _vaf(np.where(val, rec.force_n, np.nan), np.where(val, preds[2], np.nan))
+    vafs = {name: _vaf(np.where(val, y, np.nan), np.where(val, yh, np.nan))
+            for name, y, yh in zip(kind.channels, problem.data, preds)}
     return {"model": model, "profile": rec.profile, "backend": rec.backend, "rate_hz": 1.0 / rec.dt_s,
             "samples": int(len(rec.u_v)), "fit_samples": n_fit, "validation_samples": int(len(rec.u_v) - n_fit),
-            "estimates": estimates, "not_identifiable": not_ident, "assumptions": assumptions,
+            "estimates": estimates, "not_identifiable": not_ident, "assumptions": q.assumptions,
             # JSON has no NaN: a channel without a VAF (no variance in the validation segment) is null
             "vaf_pct": min((v for v in vafs.values() if math.isfinite(v)), default=None),
             "vaf_pct_by_channel": {k: (v if math.isfinite(v) else None) for k, v in vafs.items()},
             "delay_s": float(p["tau"]), "current_offset_a": float(p["i_off"]),
-            "_signals": {"t_s": rec.t_s, "i_meas": rec.i_a, "i_sim": preds[0], "w_meas": w_meas, "w_sim": w_sim,
-                         "u_v": rec.u_v, "split_s": n_fit * rec.dt_s}}
+            "_signals": {"t_s": rec.t_s, "i_meas": rec.i_a, "i_sim": preds[0], "w_meas": problem.w_meas,
+                         "w_sim": preds[1], "u_v": rec.u_v, "split_s": n_fit * rec.dt_s}}
+
+
+def _screw(plant) -> tuple[float, float, float]:
+    """tan(alpha), the screw's a3 (lead x ratio per radian) and a4 = cos(beta)."""
+    return (math.tan(math.radians(plant.alpha_deg)), plant.lead_m * plant.n_a / (2 * math.pi),
+            math.cos(plant.beta_rad))
 
 
 def geometry_of(plant) -> dict:
     """What the rig's config knows for --model full (ratio, lead, angles, mu): the factors from the
     static gain force/angle to K_cal and from the load spring to eta."""
-    t = math.tan(math.radians(plant.alpha_deg))
-    a3 = plant.lead_m * plant.n_a / (2 * math.pi)
-    a4 = math.cos(plant.beta_rad)
+    t, a3, a4 = _screw(plant)
     ka = plant.screw_stiffness_n_per_m
     kw = plant.caliper_stiffness_n_per_m * t * (plant.mu - t)
     series = (ka / a4 ** 2) / (ka / a4 ** 2 - kw)   # x_w/theta = a3 a4 * series
@@ -540,8 +690,7 @@ def geometry_of(plant) -> dict:
 
 def _reference_kth() -> float:
     p = _reference_plant()
-    t = math.tan(math.radians(p.alpha_deg))
-    a3, a4 = p.lead_m * p.n_a / (2 * math.pi), math.cos(p.beta_rad)
+    t, a3, a4 = _screw(p)
     return (a3 * a4) ** 2 * p.caliper_stiffness_n_per_m * t * (t - p.mu) / p.screw_efficiency / p.motor_inertia_kg_m2
 
 
@@ -609,11 +758,7 @@ def cmd_identify(args) -> int:
     if args.plot:
         check_plot_path(args.plot)
     if args.write:
-        w = Path(args.write)
-        if w.exists() and not args.force:
-            raise LogPathError(f"--write {args.write}: exists (give --force to overwrite)")
-        if not (w.parent if str(w.parent) else Path(".")).is_dir():
-            raise LogPathError(f"--write {args.write}: directory {w.parent} does not exist")
+        check_write_path(args.write, args.force)
     plant = None
     if args.config:
         from ewbd.config import load_config
@@ -622,10 +767,7 @@ def cmd_identify(args) -> int:
     if args.plot:
         plot(res, args.plot)
     if args.write:
-        try:
-            Path(args.write).write_text(snippet(res))
-        except OSError as exc:
-            raise LogPathError(f"--write {args.write}: cannot write ({exc.strerror or exc})") from None
+        write_text(args.write, snippet(res), args.force)
     out = {k: v for k, v in res.items() if not k.startswith("_")}
     if args.json:
         print(json.dumps(out, indent=2))
@@ -641,10 +783,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--model", choices=("motor", "full"), default="motor",
                    help="motor: R, L, K_e, K_t, J, D (wedge off the disc); full: also the stiffness in contact")
     p.add_argument("--config", metavar="FILE", help="the rig's config (its geometry, for --model full)")
-    p.add_argument("--json", action="store_true", help="one JSON object: estimates, not_identifiable, ...")
-    p.add_argument("--plot", metavar="FILE.png", help="measured vs simulated current and speed")
-    p.add_argument("--write", metavar="FILE.yaml", help="a config snippet with the identified values")
-    p.add_argument("--force", action="store_true", help="let --write overwrite an existing file")
+    add_output_arguments(p, json="one JSON object: estimates, not_identifiable, ...",
+                         plot="measured vs simulated current and speed",
+                         write="a config snippet with the identified values")
     p.set_defaults(func=cmd_identify)
     from ewbd.tools import motor_curve
     motor_curve.add_parser(sub)

@@ -52,9 +52,13 @@ def _plot(title: str, series: list[fl.PlotSeries], y_label: str, *, y_range: tup
         legend_display="floating", floating_legend_position="top-right", is_synced=True))
 
 
-def _indicator(title: str, path: str, rules: list[fl.IndicatorRule], fallback: str) -> fl.IndicatorPanel:
+def _rule(value: str, color: str, label: str, operator: str = "=") -> fl.IndicatorRule:
+    return fl.IndicatorRule(raw_value=value, operator=operator, color=color, label=label)
+
+
+def _indicator(title: str, topic: str, field: str, rules: list[fl.IndicatorRule]) -> fl.IndicatorPanel:
     return fl.IndicatorPanel(title=title, config=fl.IndicatorConfig(
-        path=path, style="background", rules=rules, fallback_color="#616161", fallback_label=fallback))
+        path=_path(topic, field), style="background", rules=rules, fallback_color="#616161", fallback_label="NO DATA"))
 
 
 def _item(content, proportion: float = 1.0) -> fl.SplitItem:
@@ -62,10 +66,15 @@ def _item(content, proportion: float = 1.0) -> fl.SplitItem:
 
 
 def build_layout() -> fl.Layout:
-    """The brake engineer's view of a run: force against setpoint, the voltage command with its
-    limits and the PID terms, current, encoder angle and motor speed from the encoder (the model's
-    true states dotted), loop lateness and compute time, the loop state, the output, the limit,
-    the driver's state and fault bits as indicators, and the events log."""
+    """The brake engineer's view of a run: the time series on the left, the state of the loop and
+    the driver, the events and the raw control message on the right."""
+    return fl.Layout(content=fl.SplitContainer(direction="row", items=[_item(_plots(), 2.6), _item(_side(), 1.0)]))
+
+
+def _plots() -> fl.SplitContainer:
+    """Force against setpoint, the voltage command with its limits and the PID terms, current,
+    encoder angle and motor speed from the encoder (the model's true states dotted), loop lateness
+    and compute time."""
     from ewbd.config import load_config
     ctl = load_config()[0].controller  # the default limits (the axis of the voltage plot)
     T, C, L, P = (schemas.TELEMETRY.topic, schemas.CONTROL.topic, schemas.LOOP.topic, schemas.PLANT.topic)
@@ -97,40 +106,37 @@ def build_layout() -> fl.Layout:
         _series(L, "lateness_us", "lateness", "#283593"),
         _series(L, "compute_us", "compute", "#f9a825"),
     ], "µs")
-    state = _indicator("Loop state", _path(C, "loop_state"),
-                       [fl.IndicatorRule(raw_value=str(code), operator="=", color=color, label=label)
-                        for code, color, label in _LOOP_STATE_RULES], "NO DATA")
-    output = _indicator("Driver output", _path(C, "output_enabled"),
-                        [fl.IndicatorRule(raw_value="true", operator="=", color="#2e7d32", label="OUTPUT ON"),
-                         fl.IndicatorRule(raw_value="false", operator="=", color="#9e9e9e", label="SAFE (OFF)")],
-                        "NO DATA")
-    limit = _indicator("Voltage limit", _path(C, "saturated"),
-                       [fl.IndicatorRule(raw_value="true", operator="=", color="#ef6c00", label="AT THE LIMIT"),
-                        fl.IndicatorRule(raw_value="false", operator="=", color="#455a64", label="within limits")],
-                       "NO DATA")
-    from firmware_protocol import DriverState  # the DBC's value table: the driver's own state
-    colors = {"DISARMED": "#9e9e9e", "ARMED": "#2e7d32", "FAULT": "#c62828"}
-    driver = _indicator("Driver state", _path(T, "driver_state"),
-                        [fl.IndicatorRule(raw_value=str(int(st)), operator="=", color=colors.get(st.name, "#616161"),
-                                          label=f"DRIVER {st.name}") for st in DriverState], "NO DATA")
-    faults = _indicator("Driver fault bits", _path(T, "fault_bits"),
-                        [fl.IndicatorRule(raw_value="0", operator="=", color="#2e7d32", label="no fault bits"),
-                         fl.IndicatorRule(raw_value="0", operator=">", color="#c62828", label="FAULT BITS SET")],
-                        "NO DATA")
-    events = fl.LogPanel(title="Events", config=fl.LogConfig(topic_to_render=schemas.EVENTS_TOPIC, show_level=True,
-                                                              show_name=True, show_time=True))
-    plots = fl.SplitContainer(direction="column", items=[
+    return fl.SplitContainer(direction="column", items=[
         _item(force, 1.4), _item(voltage, 1.2), _item(current),
         _item(fl.SplitContainer(direction="row", items=[_item(angle), _item(speed)])),
         _item(timing, 0.8),
     ])
-    side = fl.SplitContainer(direction="column", items=[
+
+
+def _side() -> fl.SplitContainer:
+    """The loop state, the output, the limit, the driver's state and fault bits as indicators, the
+    events log and the raw control message."""
+    from firmware_protocol import DriverState  # the DBC's value table: the driver's own state
+    T, C = schemas.TELEMETRY.topic, schemas.CONTROL.topic
+    state = _indicator("Loop state", C, "loop_state",
+                       [_rule(str(code), color, label) for code, color, label in _LOOP_STATE_RULES])
+    output = _indicator("Driver output", C, "output_enabled",
+                        [_rule("true", "#2e7d32", "OUTPUT ON"), _rule("false", "#9e9e9e", "SAFE (OFF)")])
+    limit = _indicator("Voltage limit", C, "saturated",
+                       [_rule("true", "#ef6c00", "AT THE LIMIT"), _rule("false", "#455a64", "within limits")])
+    colors = {"DISARMED": "#9e9e9e", "ARMED": "#2e7d32", "FAULT": "#c62828"}
+    driver = _indicator("Driver state", T, "driver_state",
+                        [_rule(str(int(st)), colors.get(st.name, "#616161"), f"DRIVER {st.name}") for st in DriverState])
+    faults = _indicator("Driver fault bits", T, "fault_bits",
+                        [_rule("0", "#2e7d32", "no fault bits"), _rule("0", "#c62828", "FAULT BITS SET", operator=">")])
+    events = fl.LogPanel(title="Events", config=fl.LogConfig(topic_to_render=schemas.EVENTS_TOPIC, show_level=True,
+                                                              show_name=True, show_time=True))
+    return fl.SplitContainer(direction="column", items=[
         _item(fl.SplitContainer(direction="row", items=[_item(state), _item(output), _item(limit)]), 0.25),
         _item(fl.SplitContainer(direction="row", items=[_item(driver), _item(faults)]), 0.25),
         _item(events, 1.5),
         _item(fl.RawMessagesPanel(title="Control message", config=fl.RawMessagesConfig(topic_path=C)), 1.0),
     ])
-    return fl.Layout(content=fl.SplitContainer(direction="row", items=[_item(plots, 2.6), _item(side, 1.0)]))
 
 
 def layout_json() -> str:

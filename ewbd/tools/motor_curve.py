@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from ewbd.tools.plotting import save_figure
 from ewbd.errors import ConfigError
+from ewbd.tools.outputs import add_output_arguments
+from ewbd.tools.plotting import save_figure
 
 RAD_S_PER_RPM = 2 * math.pi / 60
 DEFAULT_DATASHEET = "ig420024x-datasheet.yaml"  # in ewbd/defaults/
@@ -220,6 +221,5 @@ def add_parser(sub) -> None:
                    help=f"points read from the manufacturer's curve (shipped: ewbd/defaults/{DEFAULT_DATASHEET})")
     p.add_argument("--voltage", type=float, metavar="V", help="supply voltage (default: the datasheet's, else "
                    "controller.output_max_v)")
-    p.add_argument("--plot", metavar="FILE.png")
-    p.add_argument("--json", action="store_true")
+    add_output_arguments(p, plot=None, json=None)
     p.set_defaults(func=cmd_motor_curve)

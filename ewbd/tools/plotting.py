@@ -1,5 +1,6 @@
 """The --plot plumbing every command shares: which files matplotlib can write, the path
-check made before anything is read, and saving a figure (one error, the figure closed)."""
+check made before anything is read, and saving a figure (one error, the figure closed; the
+time-series figures also end the same way: grid, title, save)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -37,3 +38,12 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> None:
         raise LogPathError(f"plot file {path}: cannot write ({exc.strerror or exc})") from None
     finally:
         plt.close(fig)
+
+
+def finish_figure(fig, axes, path: str | Path, title: str | None = None) -> None:
+    """The time-series figures' common end: a light grid on every axis, the title, saved."""
+    for a in axes:
+        a.grid(True, alpha=0.3)
+    if title is not None:
+        fig.suptitle(title)
+    save_figure(fig, path)

@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ewbd.config import EwbdConfig, build_config, default_config_text, parse_yaml, read_config_file
-from ewbd.config import _apply_set, _merge  # the loader's own merge and --set: one config schema
+from ewbd.config import (  # the loader's own merge and --set: one config schema
+    EwbdConfig, apply_set, build_config, default_config_text, merge_config, parse_yaml, read_config_file)
 from ewbd.controller import PID, ControllerParams
 from ewbd.drivers.base import DriverState, MotorDriver, TelemetrySample
 from ewbd.tools.plotting import save_figure
@@ -147,16 +147,16 @@ def log_config(log, path: str, config_file: str | None, overrides: list[str]) ->
         raise LogReadError(f"log file {path}: the 'config' metadata is not a mapping of sections")
     # what the controller depends on: its own section and the loop's (the rate); the other sections
     # stay the defaults, so that a log keeps replaying when keys of unrelated sections change
-    data = _merge(data, {k: v for k, v in recorded.items() if k in REPLAYED_SECTIONS})
+    data = merge_config(data, {k: v for k, v in recorded.items() if k in REPLAYED_SECTIONS})
     user_keys: set[str] = set()
     if config_file is not None:
         user = parse_yaml(read_config_file(config_file), str(config_file)) or {}
         if not isinstance(user, dict):
             raise ConfigError(f"config file {config_file}: expected a mapping of sections (plant, controller, ...)")
-        data = _merge(data, user)
+        data = merge_config(data, user)
         user_keys |= {f"controller.{k}" for k in (user.get("controller") or {})}
     for assignment in overrides:
-        _apply_set(data, assignment)
+        apply_set(data, assignment)
         user_keys.add(assignment.partition("=")[0].strip())
     return build_config(data, f"{path} (config metadata)"), user_keys
 
@@ -251,96 +251,124 @@ class ReplayResult:
         }
 
 
-def replay(path: str, config_file: str | None = None, overrides: list[str] | None = None) -> ReplayResult:
-    """Replay one log file; bad input (missing, not an MCAP, lacking what replay needs) is exit 2."""
-    overrides = list(overrides or [])
-    log = load(path)
-    ticks = ticks_of(log, path)
-    config, user_keys = log_config(log, path, config_file, overrides)
-    pid = PID(config.controller, config.dt_s)
-    driver = LogDriver()
-    setpoint = [0.0]
-    cycle = ControlCycle(driver, pid, lambda _t: setpoint[0])
-
-    changes = run_time_changes(log)
-    applied: list[dict] = []
-    unreplayable: list[dict] = []
-    skipped = skipped_after(log)
+def contiguous_ticks(ticks: Ticks, skipped: dict[int, int]) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Per tick, whether it follows the tick before (plus the periods an overrun skipped: ``skipped``);
+    and the gaps, (last tick before, first tick after), where it does not."""
     n = len(ticks)
-    lt, tk = ticks.log_time_ns, ticks.tick
-    # contiguous: the tick follows the one before (plus the periods an overrun skipped); else a gap
+    tk = ticks.tick
     follows = np.zeros(n, dtype=bool)
     follows[0] = tk[0] == 0  # the run's first tick: the controller as constructed, at rest
     if n > 1:
         expected = tk[:-1] + 1 + np.array([skipped.get(int(k), 0) for k in tk[:-1]], dtype=np.int64)
         # the exit record is numbered after the last tick, whatever that tick skipped
         follows[1:] = (tk[1:] == expected) | ticks.exit_record[1:]
-    gaps = [(i - 1, i) for i in np.flatnonzero(~follows).tolist() if i > 0]
+    return follows, [(i - 1, i) for i in np.flatnonzero(~follows).tolist() if i > 0]
+
+
+def changes_by_tick(changes: list[Change], ticks: Ticks, gaps: list[tuple[int, int]]) -> dict[int, list[Change]]:
+    """The tick index each change is applied before: the last tick that started at or before it (the
+    loop serves requests at a tick's wake-up, before its read) -- unless a gap follows that tick and
+    the change came after the tick had ended: then it was applied in the gap, before the seed after it."""
+    lt = ticks.log_time_ns
     gap_after = {a for a, _b in gaps}
-    # each change applies before the last tick that started at or before it (the loop serves requests at
-    # a tick's wake-up, before its read) -- unless a gap follows that tick and the change came after the
-    # tick had ended: then it was applied in the gap, before the seed after it
     at: dict[int, list[Change]] = {}
     for ch in changes:
         i = int(np.searchsorted(lt, ch.log_time_ns, "right")) - 1
         if i >= 0 and i in gap_after and ch.log_time_ns > lt[i] + ticks.busy_ns[i]:
             i += 1
         at.setdefault(max(i, 0), []).append(ch)
+    return at
 
-    rec = np.zeros(n)
-    p_t, i_t, d_t = np.zeros(n), np.zeros(n), np.zeros(n)
-    compared = np.zeros(n, dtype=bool)
-    seeds: list[int] = []
-    enabled = ticks.output_enabled
-    sp, f, cur = ticks.setpoint_n, ticks.force_n, ticks.current_a
-    cnt, ang = ticks.encoder_counts, ticks.encoder_angle_rad
-    for k in range(n):
-        # the loop's state when the requests of this tick were served: as the tick before left it,
-        # then as this tick's own state events say (arm/disarm requests come before a change)
-        armed_now = bool(k > 0 and follows[k] and enabled[k - 1])
-        for ch in at.get(k, ()):
+
+class _Recompute:
+    """The loop's own PID and ControlCycle on the log as the driver, one tick at a time; what it
+    recomputed, the seeds it took and the run-time changes it applied (or could not)."""
+
+    def __init__(self, config: EwbdConfig, ticks: Ticks, user_keys: set[str]):
+        self.ticks = ticks
+        self.user_keys = user_keys
+        self.pid = PID(config.controller, config.dt_s)
+        self.driver = LogDriver()
+        self.setpoint_n = 0.0
+        self.cycle = ControlCycle(self.driver, self.pid, lambda _t: self.setpoint_n)
+        n = len(ticks)
+        self.recomputed_v = np.zeros(n)
+        self.terms_v = {"p": np.zeros(n), "i": np.zeros(n), "d": np.zeros(n)}
+        self.compared = np.zeros(n, dtype=bool)
+        self.seeds: list[int] = []
+        self.applied: list[dict] = []
+        self.unreplayable: list[dict] = []
+
+    def serve_changes(self, k: int, changes: list[Change], follows: bool) -> None:
+        """The changes served at tick ``k``'s wake-up, in the loop's state then: as the tick before
+        left it, then as this tick's own state events say (arm/disarm requests come before a change)."""
+        t, pid = self.ticks, self.pid
+        t0 = int(t.log_time_ns[0])
+        armed_now = bool(k > 0 and follows and t.output_enabled[k - 1])
+        for ch in changes:
             if ch.kind in ("arm", "disarm"):
                 armed_now = ch.kind == "arm"
                 if armed_now:
                     pid.reset()  # arming starts from rest
                 continue
             if ch.kind == "unknown":
-                unreplayable.append({"t_s": (ch.log_time_ns - int(lt[0])) / 1e9, "tick": int(tk[k]), "change": ch.text})
+                self.unreplayable.append({"t_s": (ch.log_time_ns - t0) / 1e9, "tick": int(t.tick[k]),
+                                          "change": ch.text})
                 continue
-            upd = {key: v for key, v in ch.update.items() if f"controller.{key}" not in user_keys}
+            upd = {key: v for key, v in ch.update.items() if f"controller.{key}" not in self.user_keys}
             params = pid.params.updated(upd)
-            if ch.kind != "controller" and armed_now and k > 0 and follows[k]:
+            if ch.kind != "controller" and armed_now and k > 0 and follows:
                 # the loop's bumpless retune (LoopRunner.retune_bumpless): the same PID method, with the
                 # setpoint of the tick before
-                pid.retune_bumpless(params, float(sp[k - 1]))
+                pid.retune_bumpless(params, float(t.setpoint_n[k - 1]))
             elif upd:
                 pid.retune(params)
             if upd:
-                applied.append({"t_s": (ch.log_time_ns - int(lt[0])) / 1e9, "tick": int(tk[k]), "change": ch.text,
-                                "applied": upd})
-        setpoint[0] = float(sp[k])
-        driver.sample = TelemetrySample(lt[k] / 1e9, float(cur[k]), int(cnt[k]), float(ang[k]), float(f[k]),
-                                        _STATE_OK, 0, bool(enabled[k]))
-        armed = bool(enabled[k])
-        # every tick replayed leaves the memories known (a hold resets them); before the first tick
-        # of the file and after a gap they are not: an armed tick there seeds them from its record
-        if armed and not follows[k]:
-            pid.resume(float(sp[k]), float(f[k]), float(ticks.i_term_v[k]), float(ticks.d_term_v[k]),
-                       float(ticks.voltage_cmd_v[k]))
-            seeds.append(k)
-            rec[k], p_t[k], i_t[k], d_t[k] = ticks.voltage_cmd_v[k], ticks.p_term_v[k], ticks.i_term_v[k], \
-                ticks.d_term_v[k]
-            continue
-        cycle.read(0.0)
+                self.applied.append({"t_s": (ch.log_time_ns - t0) / 1e9, "tick": int(t.tick[k]), "change": ch.text,
+                                     "applied": upd})
+
+    def tick(self, k: int, follows: bool) -> None:
+        """Tick ``k`` as the loop ran it: armed, ``cycle.update`` and ``cycle.write``; else ``cycle.hold``.
+        Every tick replayed leaves the memories known (a hold resets them); before the first tick of
+        the file and after a gap they are not: an armed tick there seeds them from its record."""
+        t, pid = self.ticks, self.pid
+        self.setpoint_n = float(t.setpoint_n[k])
+        self.driver.sample = TelemetrySample(t.log_time_ns[k] / 1e9, float(t.current_a[k]),
+                                             int(t.encoder_counts[k]), float(t.encoder_angle_rad[k]),
+                                             float(t.force_n[k]), _STATE_OK, 0, bool(t.output_enabled[k]))
+        armed = bool(t.output_enabled[k])
+        terms = self.terms_v
+        if armed and not follows:
+            pid.resume(float(t.setpoint_n[k]), float(t.force_n[k]), float(t.i_term_v[k]), float(t.d_term_v[k]),
+                       float(t.voltage_cmd_v[k]))
+            self.seeds.append(k)
+            self.recomputed_v[k] = t.voltage_cmd_v[k]
+            terms["p"][k], terms["i"][k], terms["d"][k] = t.p_term_v[k], t.i_term_v[k], t.d_term_v[k]
+            return
+        self.cycle.read(0.0)
         if armed:
-            cycle.write(cycle.update(0.0))
-            p_t[k], i_t[k], d_t[k] = pid.p_term_v, pid.i_term_v, pid.d_term_v
+            self.cycle.write(self.cycle.update(0.0))
+            terms["p"][k], terms["i"][k], terms["d"][k] = pid.p_term_v, pid.i_term_v, pid.d_term_v
         else:
-            cycle.hold(0.0)
-        rec[k] = driver.commanded_v
-        compared[k] = True
-    return ReplayResult(path, ticks, rec, {"p": p_t, "i": i_t, "d": d_t}, compared, seeds, gaps, applied, overrides,
-                        log.truncated, unreplayable)
+            self.cycle.hold(0.0)
+        self.recomputed_v[k] = self.driver.commanded_v
+        self.compared[k] = True
+
+
+def replay(path: str, config_file: str | None = None, overrides: list[str] | None = None) -> ReplayResult:
+    """Replay one log file; bad input (missing, not an MCAP, lacking what replay needs) is exit 2."""
+    overrides = list(overrides or [])
+    log = load(path)
+    ticks = ticks_of(log, path)
+    config, user_keys = log_config(log, path, config_file, overrides)
+    follows, gaps = contiguous_ticks(ticks, skipped_after(log))
+    at = changes_by_tick(run_time_changes(log), ticks, gaps)
+    rc = _Recompute(config, ticks, user_keys)
+    for k in range(len(ticks)):
+        rc.serve_changes(k, at.get(k, []), bool(follows[k]))
+        rc.tick(k, bool(follows[k]))
+    return ReplayResult(path, ticks, rc.recomputed_v, rc.terms_v, rc.compared, rc.seeds, gaps, rc.applied, overrides,
+                        log.truncated, rc.unreplayable)
 
 
 def format_summary(s: dict) -> str:

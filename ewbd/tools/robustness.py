@@ -38,9 +38,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ewbd.tools.plotting import save_figure
-from ewbd.config import EwbdConfig
+from ewbd.config import EwbdConfig, TuningParams
 from ewbd.controller import PID, ControllerParams
+from ewbd.profiles import STEP_DEFAULT_T_S, Profile, step
+from ewbd.tools.outputs import add_output_arguments
+from ewbd.tools.plotting import finish_figure
 from sim_backend.model import continuous_model, zoh
 from sim_backend.params import PlantParams
 
@@ -250,14 +252,17 @@ def scenario_config(config: EwbdConfig, geometry: str, mu: float) -> EwbdConfig:
     return build_config(data, f"mu {mu:g} ({geometry})")
 
 
-def analyze(config: EwbdConfig, step_force_n: float, hold_s: float) -> dict:
+def tuning_step(tuning: TuningParams) -> Profile:
+    """The full-demand step the tuning's targets apply to (``tuning.step_force_n``, held
+    ``tuning.hold_s``), at the time of `ewbd run`'s default profile step:F."""
+    return step(tuning.step_force_n, STEP_DEFAULT_T_S, tuning.hold_s)
+
+
+def analyze(config: EwbdConfig, profile: Profile) -> dict:
     """Step metrics (the engine), closed-loop poles and margins of the configured controller at ``config``'s plant."""
     from ewbd.engine import simulate
     from ewbd.metrics import metrics_of_result
-    from ewbd.profiles import STEP_DEFAULT_T_S, Profile
     dt = config.dt_s
-    profile = Profile(f"step:{step_force_n:g}", (0.0, STEP_DEFAULT_T_S, STEP_DEFAULT_T_S, STEP_DEFAULT_T_S + hold_s),
-                      (0.0, 0.0, step_force_n, step_force_n))
     result = simulate(config, profile)
     apply = [s for s in metrics_of_result(result) if s.direction == "apply"]
     m = apply[0].as_dict() if apply else {}
@@ -273,7 +278,8 @@ def robustness(config: EwbdConfig, mus: list[float], geometries: list[str]) -> d
     if not mus:
         raise ConfigError("robustness: the friction set is empty (give at least one --mu)")
     tun = config.tuning
-    rows = [analyze(scenario_config(config, g, mu), tun.step_force_n, tun.hold_s) for g in geometries for mu in mus]
+    profile = tuning_step(tun)
+    rows = [analyze(scenario_config(config, g, mu), profile) for g in geometries for mu in mus]
     limits = []
     for g in geometries:
         base = scenario_config(config, g, min(mus)).plant
@@ -316,13 +322,10 @@ def format_robustness(rep: dict) -> str:
 
 def plot_robustness(config: EwbdConfig, rep: dict, path: str) -> None:
     from ewbd.engine import simulate
-    from ewbd.profiles import STEP_DEFAULT_T_S, Profile
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    tun = config.tuning
-    prof = Profile("step", (0.0, STEP_DEFAULT_T_S, STEP_DEFAULT_T_S, STEP_DEFAULT_T_S + tun.hold_s),
-                   (0.0, 0.0, tun.step_force_n, tun.step_force_n))
+    prof = tuning_step(config.tuning)
     fig, ax = plt.subplots(2, 1, sharex=True, figsize=(10, 7), constrained_layout=True)
     for r in rep["rows"]:
         res = simulate(scenario_config(config, r["geometry"], r["mu"]), prof)
@@ -334,9 +337,7 @@ def plot_robustness(config: EwbdConfig, rep: dict, path: str) -> None:
     ax[1].set_ylabel("voltage cmd [V]")
     ax[1].set_xlabel("time [s]")
     ax[0].legend(fontsize=8)
-    for a in ax:
-        a.grid(True, alpha=0.3)
-    save_figure(fig, path)
+    finish_figure(fig, ax, path)
 
 
 def cmd_robustness(args) -> int:
@@ -357,6 +358,5 @@ def add_parser(subparsers) -> None:
     add_config_arguments(p)
     p.add_argument("--mu", type=float, nargs="*", metavar="X", help="friction values (default: tuning.robustness_mu)")
     p.add_argument("--geometry", nargs="+", choices=("optimized", "normal"), help="default: both")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--plot", metavar="FILE.png")
+    add_output_arguments(p, json=None, plot=None)
     p.set_defaults(func=cmd_robustness)

@@ -46,14 +46,14 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from ewbd.config import EwbdConfig, TuningParams
 from ewbd.controller import PID, ControllerParams
-from ewbd.tools.plotting import save_figure
 from ewbd.errors import ConfigError, TuningInfeasible
+from ewbd.tools.outputs import add_output_arguments, refuse_existing, write_text
+from ewbd.tools.plotting import finish_figure
 
 PENALTY = 1.0e3
 SIGNIFICANT_DIGITS = 4
@@ -111,10 +111,6 @@ def search_bounds(tuning: TuningParams, structure: str) -> list[tuple[float, flo
             for k in STRUCTURES[structure]]
 
 
-def controller_params(base: ControllerParams, values: dict[str, float | str]) -> ControllerParams:
-    return base.updated(values)
-
-
 def rounded(values: dict[str, float | str], digits: int = SIGNIFICANT_DIGITS) -> dict[str, float | str]:
     return {k: v if isinstance(v, str) else float(f"{v:.{digits}g}") for k, v in values.items()}
 
@@ -123,21 +119,14 @@ def rounded(values: dict[str, float | str], digits: int = SIGNIFICANT_DIGITS) ->
 # evaluation: one candidate at one scenario, through the engine
 
 
-def step_profile(tuning: TuningParams):
-    from ewbd.profiles import STEP_DEFAULT_T_S, Profile
-    t0 = STEP_DEFAULT_T_S  # the same step as `ewbd run`'s default profile step:F (at 0.1 s)
-    return Profile(f"step:{tuning.step_force_n:g}@{t0:g}", (0.0, t0, t0, t0 + tuning.hold_s),
-                   (0.0, 0.0, tuning.step_force_n, tuning.step_force_n))
-
-
 class Evaluator:
     """The scenarios' configs and sampled plants, built once (in each worker process)."""
 
     def __init__(self, config: EwbdConfig, scenarios: list[Scenario]):
-        from ewbd.tools.robustness import SampledPlant, scenario_config
+        from ewbd.tools.robustness import SampledPlant, scenario_config, tuning_step
         self.config = config
         self.tuning = config.tuning
-        self.profile = step_profile(config.tuning)
+        self.profile = tuning_step(config.tuning)
         self.configs = [scenario_config(config, s.geometry, s.mu) for s in scenarios]
         self.plants = [SampledPlant(c.plant, c.dt_s) for c in self.configs]
 
@@ -201,7 +190,7 @@ def _init_worker(config: EwbdConfig, scenarios: list[Scenario]) -> None:
 def _evaluate_chunk(si: int, structure: str, xs: np.ndarray, gate: bool) -> np.ndarray:
     ev = _EVALUATOR
     base = ev.config.controller
-    return np.array([ev.evaluate(si, controller_params(base, decode(x, structure)), gate) for x in xs])
+    return np.array([ev.evaluate(si, base.updated(decode(x, structure)), gate) for x in xs])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -323,78 +312,106 @@ def scenarios_of(config: EwbdConfig, mus: list[float] | None, geometries: list[s
     return out
 
 
+class _Search:
+    """One tuning run: the global search, the local refinement and the rounding, on one pool of
+    evaluators, keeping the best candidate any batch has scored (the explicit state of the run)."""
+
+    def __init__(self, config: EwbdConfig, scenarios: list[Scenario], objective: str, structure: str,
+                 workers: int, progress: bool):
+        self.tun = config.tuning
+        self.objective, self.structure = objective, structure
+        self.bounds = search_bounds(self.tun, structure)
+        self.lo = np.array([b[0] for b in self.bounds])
+        self.hi = np.array([b[1] for b in self.bounds])
+        self.integral = np.array([k in CHOICES for k in STRUCTURES[structure]])  # the choices (DE's integrality)
+        c = config.controller
+        self.x0 = np.clip(encode(c, structure) if c.kp > 0 and c.ki > 0 and c.kd > 0 and c.tf > 0
+                          else (self.lo + self.hi) / 2, self.lo, self.hi)
+        self.pool = _Pool(config, scenarios, workers)
+        self.bar = _progress(self.tun.generations + (1 if self.tun.local_evaluations else 0), progress)
+        self.best_f, self.best_x = math.inf, self.x0
+
+    def batch(self, xs: np.ndarray) -> np.ndarray:
+        """The scalar of each candidate (rows of ``xs``); the best seen so far is kept."""
+        m = self.pool.metrics(self.structure, xs)
+        f = np.array([scalar(mi, self.tun, self.objective) for mi in m])
+        j = int(np.argmin(f))
+        if f[j] < self.best_f:
+            self.best_f, self.best_x = float(f[j]), np.array(xs[j])
+        return f
+
+    def _generation_done(self, *_args, **_kwargs) -> None:
+        if self.bar is not None:
+            self.bar.update(1)  # (its return value must not reach DE: a true callback result stops the search)
+
+    def global_search(self) -> np.ndarray:
+        """Differential evolution from the configured controller (one member of the first generation)."""
+        from scipy.optimize import differential_evolution
+        tun = self.tun
+        popsize = max(1, math.ceil(tun.population / len(self.bounds)))
+        de = differential_evolution(
+            lambda X: self.batch(X.T), self.bounds, vectorized=True, updating="deferred", popsize=popsize,
+            maxiter=tun.generations, seed=tun.seed, polish=False, x0=self.x0, tol=0.0, atol=0.0,
+            mutation=(0.5, 1.0), recombination=0.7, integrality=self.integral, callback=self._generation_done)
+        return de.x if de.fun <= self.best_f else self.best_x
+
+    def refine(self, x_best: np.ndarray) -> np.ndarray:
+        """Nelder-Mead on the continuous coordinates (the choices stay as the global search left them)."""
+        from scipy.optimize import minimize
+        if self.bar is not None:
+            self.bar.set_description("ewbd tune (refining)")
+        cont = ~self.integral
+
+        def full(xc: np.ndarray) -> np.ndarray:
+            x = x_best.copy()
+            x[cont] = np.clip(xc, self.lo[cont], self.hi[cont])
+            return x
+
+        def f1(xc: np.ndarray) -> float:
+            return float(self.batch(full(xc)[None])[0])
+        start = x_best[cont]
+        loc = minimize(f1, start, method="Nelder-Mead",
+                       options={"maxfev": self.tun.local_evaluations, "xatol": 1e-4, "fatol": 1e-6,
+                                "initial_simplex": _simplex(start, self.lo[cont], self.hi[cont])})
+        if self.bar is not None:
+            self.bar.update(1)
+        return full(loc.x) if loc.fun < f1(start) else x_best
+
+    def round_for_config(self, base: ControllerParams, x_best: np.ndarray) -> tuple[ControllerParams, np.ndarray]:
+        """The controller for the config file and its metrics. The optimum sits on a constraint
+        boundary, so if 4 digits step over it, keep more (the values printed are the values evaluated)."""
+        for digits in ROUNDING_DIGITS:
+            tuned = base.updated(rounded(decode(x_best, self.structure), digits))
+            tuned_m = self.pool.metrics(self.structure, encode(tuned, self.structure)[None], gate=False)[0]
+            if sum(violations(tuned_m, self.tun).values()) == 0.0:
+                break
+            if digits == ROUNDING_DIGITS[0] and self.best_f >= PENALTY:  # infeasible anyway: report 4 digits
+                break
+        return tuned, tuned_m
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.pool.close()
+
+
 def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = None, structure: str | None = None,
          progress: bool = False) -> dict:
     """Search, refine, round; then evaluate the tuned and the configured controller at every scenario."""
-    from scipy.optimize import differential_evolution, minimize
     tun = config.tuning
     objective = objective or tun.objective
     structure = structure or tun.structure
     workers = tun.workers or os.cpu_count() or 1
-    bounds = search_bounds(tun, structure)
-    lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
-    x0 = np.clip(encode(config.controller, structure) if config.controller.kp > 0 and config.controller.ki > 0
-                 and config.controller.kd > 0 and config.controller.tf > 0 else (lo + hi) / 2, lo, hi)
     t_start = time.perf_counter()
-    pool = _Pool(config, scenarios, workers)
-    bar = _progress(tun.generations + (1 if tun.local_evaluations else 0), progress)
-    best = {"f": math.inf, "x": x0}
-
-    def batch(xs: np.ndarray) -> np.ndarray:
-        m = pool.metrics(structure, xs)
-        f = np.array([scalar(mi, tun, objective) for mi in m])
-        j = int(np.argmin(f))
-        if f[j] < best["f"]:
-            best.update(f=float(f[j]), x=np.array(xs[j]))
-        return f
-
-    def _generation_done(*_args, **_kwargs) -> None:
-        if bar is not None:
-            bar.update(1)  # (its return value must not reach DE: a true callback result stops the search)
-
+    search = _Search(config, scenarios, objective, structure, workers, progress)
     try:
-        popsize = max(1, math.ceil(tun.population / len(bounds)))
-        integral = np.array([k in CHOICES for k in STRUCTURES[structure]])
-        de = differential_evolution(
-            lambda X: batch(X.T), bounds, vectorized=True, updating="deferred", popsize=popsize,
-            maxiter=tun.generations, seed=tun.seed, polish=False, x0=x0, tol=0.0, atol=0.0, mutation=(0.5, 1.0),
-            recombination=0.7, integrality=integral, callback=_generation_done)
-        x_best = de.x if de.fun <= best["f"] else best["x"]
+        x_best = search.global_search()
         if tun.local_evaluations:
-            if bar is not None:
-                bar.set_description("ewbd tune (refining)")
-
-            cont = ~integral  # the choices stay as the global search left them
-
-            def full(xc):
-                x = x_best.copy()
-                x[cont] = np.clip(xc, lo[cont], hi[cont])
-                return x
-
-            def f1(xc):
-                return float(batch(full(xc)[None])[0])
-            start = x_best[cont]
-            loc = minimize(f1, start, method="Nelder-Mead",
-                           options={"maxfev": tun.local_evaluations, "xatol": 1e-4, "fatol": 1e-6,
-                                    "initial_simplex": _simplex(start, lo[cont], hi[cont])})
-            if bar is not None:
-                bar.update(1)
-            if loc.fun < f1(start):
-                x_best = full(loc.x)
-        # round for the config file; the optimum sits on a constraint boundary, so if 4 digits step
-        # over it, keep more (the values printed are always the values evaluated)
-        for digits in ROUNDING_DIGITS:
-            tuned = controller_params(config.controller, rounded(decode(x_best, structure), digits))
-            tuned_m = pool.metrics(structure, encode(tuned, structure)[None], gate=False)[0]
-            if sum(violations(tuned_m, tun).values()) == 0.0:
-                break
-            if digits == ROUNDING_DIGITS[0] and best["f"] >= PENALTY:  # infeasible anyway: report 4 digits
-                break
-        evaluations, simulations = pool.evaluations, pool.simulations
+            x_best = search.refine(x_best)
+        tuned, tuned_m = search.round_for_config(config.controller, x_best)
+        evaluations, simulations = search.pool.evaluations, search.pool.simulations
     finally:
-        if bar is not None:
-            bar.close()
-        pool.close()
+        search.close()
     elapsed = time.perf_counter() - t_start
     ev = Evaluator(config, scenarios)
     base_m = np.array([ev.evaluate(i, config.controller) for i in range(len(scenarios))])
@@ -546,12 +563,12 @@ def infeasible_message(result: dict) -> str:
 
 def plot_result(config: EwbdConfig, result: dict, scenarios: list[Scenario], path: str) -> None:
     from ewbd.engine import simulate
-    from ewbd.tools.robustness import scenario_config
+    from ewbd.tools.robustness import scenario_config, tuning_step
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    profile = step_profile(config.tuning)
-    tuned = controller_params(config.controller, result["gains"])
+    profile = tuning_step(config.tuning)
+    tuned = config.controller.updated(result["gains"])
     fig, ax = plt.subplots(2, 1, sharex=True, figsize=(10, 7), constrained_layout=True)
     for i, s in enumerate(scenarios):
         for which, params, style in (("tuned", tuned, "-"), ("configured", config.controller, ":")):
@@ -564,21 +581,7 @@ def plot_result(config: EwbdConfig, result: dict, scenarios: list[Scenario], pat
     ax[0].legend(fontsize=8)
     ax[1].set_ylabel("voltage cmd [V]")
     ax[1].set_xlabel("time [s]")
-    for a in ax:
-        a.grid(True, alpha=0.3)
-    fig.suptitle(f"ewbd tune: {result['structure']}, {result['objective']}")
-    save_figure(fig, path)
-
-
-def write_snippet(result: dict, path: str, force: bool) -> None:
-    from ewbd.errors import LogPathError
-    p = Path(path)
-    if p.exists() and not force:
-        raise LogPathError(f"--write {path}: exists (give --force to overwrite)")
-    try:
-        p.write_text(config_snippet(result))
-    except OSError as exc:
-        raise LogPathError(f"--write {path}: cannot write ({exc.strerror or exc})") from None
+    finish_figure(fig, ax, path, f"ewbd tune: {result['structure']}, {result['objective']}")
 
 
 def cmd_tune(args) -> int:
@@ -590,14 +593,13 @@ def cmd_tune(args) -> int:
         extra.append(f"tuning.structure={args.structure}")
     config, _ = load_config(args.config, list(args.overrides) + extra)
     scenarios = scenarios_of(config, args.mu, args.geometry)
-    if args.write and Path(args.write).exists() and not args.force:
-        from ewbd.errors import LogPathError
-        raise LogPathError(f"--write {args.write}: exists (give --force to overwrite)")
+    if args.write:
+        refuse_existing(args.write, args.force)  # before the search (the directory is tried when writing)
     result = tune(config, scenarios, progress=sys.stderr.isatty() and not args.json)
     if not result["feasible"]["tuned"]:
         raise TuningInfeasible(infeasible_message(result))
     if args.write:
-        write_snippet(result, args.write, args.force)
+        write_text(args.write, config_snippet(result), args.force)
     if args.plot:
         plot_result(config, result, scenarios, args.plot)
     print(json.dumps(result, indent=2) if args.json else format_result(result))
@@ -615,9 +617,8 @@ def add_parsers(subparsers) -> None:
                    help="geometries in the set (default: tuning.geometries, else plant.geometry)")
     p.add_argument("--objective", choices=("itae", "iae", "settling"), help="default: tuning.objective")
     p.add_argument("--structure", choices=tuple(STRUCTURES), help="default: tuning.structure")
-    p.add_argument("--write", metavar="FILE.yaml", help="save the controller: snippet (refuses to overwrite)")
-    p.add_argument("--force", action="store_true", help="let --write overwrite an existing file")
-    p.add_argument("--plot", metavar="FILE.png", help="step responses, tuned vs configured")
-    p.add_argument("--json", action="store_true", help='one JSON object: {"gains": ..., "table": [...], ...}')
+    add_output_arguments(p, write="save the controller: snippet (refuses to overwrite)",
+                         plot="step responses, tuned vs configured",
+                         json='one JSON object: {"gains": ..., "table": [...], ...}')
     p.set_defaults(func=cmd_tune)
     robustness.add_parser(subparsers)

@@ -6,14 +6,17 @@ Enable in tests/conftest.py with:   pytest_plugins = ["tests.harness.fixtures"]
 vcan0: the host's own vcan where there is one, else a User-Mode-Linux guest per run.
 It skips (with the exact reason) only when no vcan can be obtained at all; with
 CI=true in the environment it fails instead, so that CI never passes an end-to-end
-test silently skipped.
+test silently skipped. Its speed (``vcan_env.speed``, tests/harness/speed.py) is measured once,
+here: the guest tests take their rates and timeouts from it.
 """
 
 from __future__ import annotations
 
+import subprocess
+
 import pytest
 
-from tests.harness.vcan import VcanEnvironment, find_vcan, in_ci, last_reason
+from tests.harness.vcan import VcanEnvironment, VcanHarnessError, find_vcan, in_ci, last_reason
 
 
 def unavailable(reason: str, ci: bool | None = None) -> None:
@@ -29,6 +32,11 @@ def vcan_env() -> VcanEnvironment:
     if env is None:
         unavailable(last_reason())
     print(f"\n[vcan] {env.kind}: {env.description}; obtained in {env.setup_s:.2f} s")
+    try:  # measured once for the session: every guest test's rate and timeouts come from it
+        print(f"[vcan] {env.speed.describe()}")
+    except (VcanHarnessError, subprocess.TimeoutExpired) as exc:
+        env.close()
+        unavailable(f"the speed probe in the guest failed: {exc}")
     try:
         yield env
     finally:

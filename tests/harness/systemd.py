@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tests.harness.speed import GuestSpeed
 from tests.harness.vcan import _run_group, _tail
 
 HARNESS_DIR = Path(__file__).resolve().parent
@@ -23,7 +24,12 @@ REPO = HARNESS_DIR.parents[1]
 
 
 class SystemdHarnessError(RuntimeError):
-    """The harness failed (setup, venv, or the guest did not boot or finish), not a test step."""
+    """The harness failed (setup, venv, or the guest did not boot), not a test step."""
+
+
+class GuestTimeout(SystemdHarnessError):
+    """The guest booted but its scenario did not end in time: a failure of the run, never a reason
+    to skip (a slow or busy host makes the scenario's own waits longer, tests/harness/speed.py)."""
 
 
 def default_cache_dir() -> Path:
@@ -58,6 +64,15 @@ class GuestRun:
     def journal(self) -> str:
         return self.text("journal.txt")
 
+    def speed(self) -> GuestSpeed:
+        """The guest's measured speed (install.sh runs tests/harness/speed.py in it)."""
+        return GuestSpeed.from_json(self.text("guest-speed.json"))
+
+    def speed_edit(self) -> dict:
+        """The config edit derived from it and merged into /etc/ewbd/ewbd.yaml (nested, as YAML)."""
+        import yaml
+        return yaml.safe_load(self.text("guest-speed.yaml"))
+
 
 @dataclass
 class SystemdGuest:
@@ -72,13 +87,17 @@ class SystemdGuest:
             raise FileNotFoundError(script)
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "binds").write_text(f"{self.venv} /opt/ewbd/venv\n")
-        (run_dir / "inside.sh").write_text(f"REPO={REPO}\nexport REPO\n. {script}\n")
+        forced = os.environ.get("EWBD_GUEST_FACTOR", "").strip()  # tests/harness/speed.py's knob, into the guest
+        (run_dir / "inside.sh").write_text(f"REPO={REPO}\nexport REPO\n"
+                                           + (f"export EWBD_GUEST_FACTOR={float(forced)!r}\n" if forced else "")
+                                           + f". {script}\n")
         env = dict(os.environ, SD_UML_CACHE=str(self.cache_dir), SD_TIMEOUT=f"{timeout_s:.0f}")
         t0 = time.monotonic()
         try:
             cp = _run_group(["bash", str(HARNESS_DIR / "with-systemd.sh"), str(run_dir)], timeout_s + 30, env=env)
         except subprocess.TimeoutExpired as exc:
-            raise SystemdHarnessError(f"the guest did not end within {timeout_s + 30:.0f} s") from exc
+            raise GuestTimeout(f"the guest did not end within {timeout_s + 30:.0f} s (partial results: "
+                               f"{run_dir}/out)") from exc
         wall = time.monotonic() - t0
         out = run_dir / "out"
         times = {}
@@ -87,10 +106,15 @@ class SystemdGuest:
                 k, _, v = line.partition(" ")
                 times[k] = float(v)
         if cp.returncode == 125 or not (out / "inside.rc").exists():
+            if "uml rc=124" in cp.stderr:  # with-systemd.sh's `timeout SD_TIMEOUT` ended it
+                raise GuestTimeout(f"the scenario did not end within {timeout_s:.0f} s (partial results: {out}): "
+                                   f"{_tail(cp.stderr, 8)}")
             raise SystemdHarnessError(f"the guest failed (rc={cp.returncode}): {_tail(cp.stderr, 8)}")
         run = GuestRun(out, cp.returncode, times, cp.stderr, wall)
         self.runs.append(run)
         print(f"\n[systemd] scenario {scenario}: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()))
+        if (out / "guest-speed.json").exists():
+            print(f"[systemd] {run.speed().describe()}; derived: {run.speed_edit()}")
         return run
 
 

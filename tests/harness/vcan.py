@@ -38,9 +38,12 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from tests.harness.speed import GuestSpeed, GuestTiming
 
 HARNESS_DIR = Path(__file__).resolve().parent
 
@@ -129,6 +132,32 @@ class VcanEnvironment:
     setup_s: float = 0.0  # time find_vcan spent obtaining it (incl. a UML boot check)
     last_run_s: float = 0.0  # wall time of the latest run()
     _closed: bool = field(default=False, repr=False)
+    _speed: GuestSpeed | None = field(default=None, repr=False)
+
+    # ---------------------------------------------------------------- speed
+    @property
+    def speed(self) -> GuestSpeed:
+        """Where the commands run, measured once (tests/harness/speed.py: ~1.5 s and one guest boot):
+        the guest tests' rates, run lengths and timeouts come from it (``scaled``, ``rate_hz_for``)."""
+        if self._speed is None:
+            cp = self.run([sys.executable, str(HARNESS_DIR / "speed.py"), self.interface], timeout_s=60)
+            if cp.returncode != 0:
+                raise VcanHarnessError(f"speed probe failed (rc={cp.returncode}): {_tail(cp.stderr)}", cp)
+            self._speed = GuestSpeed.from_json(cp.stdout)
+        return self._speed
+
+    def scaled(self, seconds: float) -> float:
+        """A duration or timeout that holds on the reference guest, for this one."""
+        return self.speed.scaled(seconds)
+
+    def rate_hz_for(self, nominal_hz: float) -> float:
+        """The loop rate here of a run that holds ``nominal_hz`` on the reference guest."""
+        return self.speed.rate_hz_for(nominal_hz)
+
+    def timing(self, **nominal) -> GuestTiming:
+        """A vcan run's rate, timeouts and arming gate here, from the nominal values
+        (``GuestTiming.derive``'s keywords)."""
+        return GuestTiming.derive(self.speed, **nominal)
 
     # ------------------------------------------------------------------ run
     def run(self, argv: list[str], timeout_s: float, env: dict | None = None,
@@ -163,6 +192,8 @@ class VcanEnvironment:
 
     def _run_uml(self, argv, timeout_s, run_env, cwd) -> subprocess.CompletedProcess:
         allowance = _env_float("EWBD_VCAN_BOOT_ALLOWANCE", 3.0)
+        if self._speed is not None:  # a slower guest boots and shuts down slower too
+            allowance = self._speed.scaled(allowance)
         guest_timeout = max(float(timeout_s), 0.1) + allowance
         # with-vcan.sh forwards its whole environment into the guest; its own knobs
         # are harmless there.

@@ -10,7 +10,7 @@
 # cache is ${XDG_CACHE_HOME:-$HOME/.cache}/ewbd-vcan-uml, scripts are invoked via
 # bash and the init is copied into the run dir, so the checkout's exec bits don't matter.
 #
-# Knobs: VCAN_TIMEOUT, VCAN_IFACES, VCAN_UML_MEM (1G), VCAN_RMEM (4194304),
+# Knobs: VCAN_TIMEOUT, VCAN_IFACES, VCAN_UML_MEM (1G), VCAN_RMEM (4194304), VCAN_NICE (-10 as root),
 #        VCAN_EXTRA_MODS ("drivers/net/can/vxcan,net/can/can-gw"), VCAN_UML_SECCOMP (auto),
 #        VCAN_TIMING=1 (print phase timings to stderr), VCAN_KEEP=1 (keep run dir),
 #        VCAN_UML_CACHE, VCAN_UML_SUITE, VCAN_UML_MIRROR (see setup-uml.sh).
@@ -44,8 +44,12 @@ exec 3> >(exec cat); outpid=$!
 exec 4> >(exec cat >&2); errpid=$!
 T=()
 [ -n "${VCAN_TIMEOUT:-}" ] && T=(timeout -k 10 "$VCAN_TIMEOUT")
+# The guest runs a closed loop of 3-5 processes on ONE host CPU: with the host loaded (load 11 on
+# 2 cores measured here) it was descheduled for 0.3-1.4 s at a time, past every timeout of the
+# runs. VCAN_NICE (default -10 as root, as SD_NICE in with-systemd.sh; 0 = off) gives it the CPU.
+NICE=${VCAN_NICE--10}; [ "$(id -u)" = 0 ] || NICE=0
 date +%s.%N > "$RUN/t_start"
-"${T[@]}" env LD_LIBRARY_PATH="$CACHE/lib" "$CACHE/linux.uml" \
+"${T[@]}" nice -n "$NICE" env LD_LIBRARY_PATH="$CACHE/lib" "$CACHE/linux.uml" \
   umid="vcan$$" uml_dir="$RUN" mem="${VCAN_UML_MEM:-1G}" \
   root=/dev/root rootfstype=hostfs rootflags=/ rw quiet \
   initcall_blacklist=raid6_init,raid6_select_algo \

@@ -8,16 +8,25 @@ cd "$REPO"
 # 2. the user; operators in group ewbd (alice), someone outside it (bob)
 mkdir -p /etc/sysusers.d && cp systemd/sysusers.d/ewbd.conf /etc/sysusers.d/ && systemd-sysusers
 useradd -M -G ewbd alice && useradd -M bob
-# 3. the config, then the harness's guest edit (tests/harness/systemd/ewbd-guest.yaml), checked
+# 3. the config, then the harness's guest edits, checked: tests/harness/systemd/ewbd-guest.yaml, and
+#    the rate, arming gate and CAN timeouts derived from this guest's measured speed
+#    (tests/harness/speed.py, on can0 before anything uses it; $OUT/guest-speed.json for the tests,
+#    FACTOR for the scenario's waits: lib.sh's `scaled`)
 mkdir -p /etc/ewbd && cp docs/ewbd.example.yaml /etc/ewbd/ewbd.yaml
-/opt/ewbd/venv/bin/python3 - /etc/ewbd/ewbd.yaml tests/harness/systemd/ewbd-guest.yaml <<'PY'
+/opt/ewbd/venv/bin/python3 tests/harness/speed.py can0 --systemd-edit "$OUT/guest-speed.yaml" > "$OUT/guest-speed.json" \
+  || echo "INSTALL-FAILED: speed probe"
+FACTOR=$(/opt/ewbd/venv/bin/python3 -c 'import json, sys; print(json.load(sys.stdin)["factor"])' < "$OUT/guest-speed.json") \
+  || FACTOR=1
+/opt/ewbd/venv/bin/python3 - /etc/ewbd/ewbd.yaml tests/harness/systemd/ewbd-guest.yaml "$OUT/guest-speed.yaml" <<'PY'
 import sys, yaml
 def merge(a, b):
     for k, v in b.items():
         a[k] = merge(a.get(k) or {}, v) if isinstance(v, dict) else v
     return a
-path, edit = sys.argv[1:]
-cfg = merge(yaml.safe_load(open(path)), yaml.safe_load(open(edit)))
+path, *edits = sys.argv[1:]
+cfg = yaml.safe_load(open(path))
+for edit in edits:
+    cfg = merge(cfg, yaml.safe_load(open(edit)))
 open(path, "w").write(yaml.safe_dump(cfg, sort_keys=False))
 PY
 /opt/ewbd/venv/bin/ewbd design --config /etc/ewbd/ewbd.yaml > "$OUT/design.txt" 2>&1 || echo "INSTALL-FAILED: ewbd design --config"

@@ -1,7 +1,8 @@
 """last_control.py MCAP...: per file, one JSON object per line: whether ewbd's own reader
 (ewbd.mcaplog.reader, of the installed venv: the code that wrote the file) reads it to the end,
-and the last /ewb/control message (by log time) with a summary of the run. Runs in the guest, so
-the file is judged by the same ewbd version that wrote it."""
+the last /ewb/control message (by log time) with a summary of the run, and the loop's start in it
+(the "loop started" event's log time: the first tick's deadline, ns since the epoch). Runs in the
+guest, so the file is judged by the same ewbd version that wrote it."""
 import json
 import sys
 from pathlib import Path
@@ -13,6 +14,8 @@ from ewbd.mcaplog.reader import read_log
 for path in sys.argv[1:]:
     log = read_log(path)
     row = {"file": Path(path).name, "truncated": bool(log.truncated), "truncation_error": log.truncation_error}
+    started = [e.log_time_ns for e in log.events if e.name == "state" and e.message.endswith("loop started")]
+    row["loop_started_ns"] = min(started) if started else None
     c = log.topics.get("/ewb/control")
     if c is not None and len(c):
         i = int(np.argmax(c.log_time))

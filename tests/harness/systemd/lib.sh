@@ -3,6 +3,9 @@
 EWBCTL=/opt/ewbd/venv/bin/ewbctl
 PY=/opt/ewbd/venv/bin/python3
 HARNESS=$REPO/tests/harness/systemd
+# scaled S: S seconds (what holds on the reference guest) for this guest, whole seconds rounded up:
+# FACTOR is its measured slowness (install.sh, tests/harness/speed.py; 1 until measured)
+scaled() { awk -v s="$1" -v f="${FACTOR:-1}" 'BEGIN { v = s * f; printf "%d\n", (v == int(v)) ? v : int(v) + 1 }'; }
 # rec NAME CMD...: CMD's stdout+stderr into $OUT/NAME, its exit status into $OUT/NAME.rc
 rec() { local n=$1; shift; "$@" > "$OUT/$n" 2>&1; local rc=$?; echo "$rc" > "$OUT/$n.rc"; return $rc; }
 # wait_until TIMEOUT_S CMD...: poll CMD every 0.2 s until it succeeds; 1 when the time ran out
@@ -13,9 +16,9 @@ wait_until() {
 prop() { systemctl show -p "$2" --value "$1"; }
 is_state() { [ "$(prop "$1" ActiveState)" = "$2" ]; }
 # arm_as USER: `ewbctl arm` as an operator; refusals that a starting service gives for a moment
-# (the loop not on time yet, the first telemetry or heartbeat not in) are retried for 60 s
+# (the loop not on time yet, the first telemetry or heartbeat not in) are retried for 60 s (scaled)
 arm_as() {
-  local out rc end=$(( $(date +%s) + 60 ))
+  local out rc end=$(( $(date +%s) + $(scaled 60) ))
   while :; do
     out=$(runuser -u "$1" -- "$EWBCTL" arm 2>&1); rc=$?
     echo "$out"

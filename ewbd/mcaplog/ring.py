@@ -6,6 +6,8 @@ Publication is signalled by one byte per slot on a pipe (the doorbell), so the c
 touches a slot after a syscall that orders it after the producer's writes; the consumer
 copies a slot's payload before advancing the read count.  At most ``n_slots`` slots are in
 flight, so the doorbell pipe (64 KiB) can never fill and the producer's write never blocks.
+Rule: the layout is declared here only; the producer (writer.py) and the consumer (_proc.py) take
+its offsets and the event payload's format (which the live view's datagrams carry too) from here.
 """
 from __future__ import annotations
 
@@ -15,9 +17,10 @@ KIND_TICKS = 1
 KIND_EVENT = 2
 KIND_FRAMES = 3  # raw bus frames (ewbd.canlog.FRAME_STRUCT records)
 HEADER = 128
-_SLOT_HDR = struct.Struct("<II")
-_U64 = struct.Struct("<Q")
-_U32 = struct.Struct("<I")
+READ_COUNT_AT, ERROR_FLAG_AT, WRITE_COUNT_AT = 0, 8, 64
+COUNT = struct.Struct("<Q")  # the read and write counts
+FLAG = struct.Struct("<I")  # the error flag
+SLOT_HEADER = struct.Struct("<II")  # kind, payload length
 _EVENT = struct.Struct("<qBII")
 
 
@@ -26,24 +29,27 @@ def shm_size(n_slots: int, slot_size: int) -> int:
 
 
 class RingView:
+    """The consumer's side of the ring (the writer process): pop each slot the doorbell announced."""
+
     def __init__(self, mm, n_slots: int, slot_size: int):
         self.mm = mm
         self.n = n_slots
         self.slot_size = slot_size
         self.mv = memoryview(mm)
-        self.r = _U64.unpack_from(mm, 0)[0]
+        self.r = COUNT.unpack_from(mm, READ_COUNT_AT)[0]
 
     # consumer side
     def pop(self) -> tuple[int, bytes]:
         off = HEADER + (self.r % self.n) * self.slot_size
-        kind, length = _SLOT_HDR.unpack_from(self.mm, off)
-        payload = bytes(self.mv[off + 8 : off + 8 + length])
+        kind, length = SLOT_HEADER.unpack_from(self.mm, off)
+        start = off + SLOT_HEADER.size
+        payload = bytes(self.mv[start : start + length])
         self.r += 1
-        _U64.pack_into(self.mm, 0, self.r)
+        COUNT.pack_into(self.mm, READ_COUNT_AT, self.r)
         return kind, payload
 
     def set_error(self) -> None:
-        _U32.pack_into(self.mm, 8, 1)
+        FLAG.pack_into(self.mm, ERROR_FLAG_AT, 1)
 
 
 def pack_event(log_time_ns: int, level: int, name: str, message: str, max_len: int) -> bytes:

@@ -1,23 +1,20 @@
 """Writer-side encoding of packed tick batches into MCAP Message records (ROS 2 CDR bodies).
 
 Every periodic message is a fixed CDR struct (schemas.py), so one tick's records -- for each
-topic the 31-byte MCAP Message header (opcode, length, channel, sequence, log and publish
-time) followed by the CDR body -- are one fixed-size numpy structured record.  A batch is
-encoded by assigning the tick columns to a structured array of that dtype; its ``tobytes()``
-is the records, ready for the chunk.  No per-tick Python code runs.
+topic the Message header (mcap_layout.MESSAGE_HEADER: opcode, length, channel, sequence, log
+and publish time) followed by the CDR body -- are one fixed-size numpy structured record.
+Rule: a batch is encoded by assigning the tick columns to a structured array of that dtype; its
+``tobytes()`` is the records, ready for the chunk.  No per-tick Python code runs.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from .cdr import CDR_LE_HEADER, fixed_dtype
+from .mcap_layout import MESSAGE_HEADER, MESSAGE_HEADER_SIZE, MESSAGE_LENGTH_BEFORE_BODY, OP_MESSAGE
 from .records import TICK_DTYPE
 from .schemas import TELEMETRY, TopicSpec, topic_schema
 
-MESSAGE_OPCODE = 0x05
-MSG_HEADER_SIZE = 31  # opcode u8, record length u64, channel u16, sequence u32, log_time u64, publish_time u64
-_HDR_FIELDS = (("op", "u1", 0), ("len", "<u8", 1), ("chan", "<u2", 9), ("seq", "<u4", 11),
-               ("log", "<u8", 15), ("pub", "<u8", 23))
 _ENCAP = np.frombuffer(CDR_LE_HEADER, "<u4")[0]
 
 
@@ -50,30 +47,31 @@ class TickEncoder:
         for j, (cid, spec) in enumerate(channels):
             body = fixed_dtype(topic_schema(spec))
             assert body is not None and body.names == spec.fields
-            for h, fmt, off in _HDR_FIELDS:
+            for h in MESSAGE_HEADER.names:
+                fmt, off = MESSAGE_HEADER.fields[h][:2]
                 names.append(f"{j}.{h}")
                 formats.append(fmt)
                 offsets.append(base + off)
             names.append(f"{j}.encap")
             formats.append("<u4")
-            offsets.append(base + MSG_HEADER_SIZE)
+            offsets.append(base + MESSAGE_HEADER_SIZE)
             for f in spec.fields:
                 fmt, off = body.fields[f]
                 names.append(f"{j}.{f}")
                 formats.append(fmt)
-                offsets.append(base + MSG_HEADER_SIZE + off)
+                offsets.append(base + MESSAGE_HEADER_SIZE + off)
                 self._assign.append((f"{j}.{f}", f))
-            rec_len = MSG_HEADER_SIZE - 9 + body.itemsize  # the length field counts from the channel id
-            self._const += [(f"{j}.op", MESSAGE_OPCODE), (f"{j}.len", rec_len), (f"{j}.chan", cid),
+            rec_len = MESSAGE_LENGTH_BEFORE_BODY + body.itemsize
+            self._const += [(f"{j}.op", OP_MESSAGE), (f"{j}.len", rec_len), (f"{j}.chan", cid),
                             (f"{j}.encap", int(_ENCAP))]
             if spec.topic == TELEMETRY.topic:
                 self._pub_from_sample.append(f"{j}.pub")
-            self.body_slices.append((base + MSG_HEADER_SIZE, body.itemsize))
-            base += MSG_HEADER_SIZE + body.itemsize
+            self.body_slices.append((base + MESSAGE_HEADER_SIZE, body.itemsize))
+            base += MESSAGE_HEADER_SIZE + body.itemsize
         self.group_size = base
         self.group_dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": base})
         self.chan_ids = np.array([c for c, _s in channels], dtype=np.uint16)
-        self._rel_in_group = np.array([s - MSG_HEADER_SIZE for s, _n in self.body_slices], dtype=np.int64)
+        self._rel_in_group = np.array([s - MESSAGE_HEADER_SIZE for s, _n in self.body_slices], dtype=np.int64)
         self._buf: np.ndarray | None = None
 
     def _buffer(self, n: int) -> np.ndarray:
