@@ -466,7 +466,6 @@ class Quantities:
 class MotorModel:
     """``--model motor``: the DC motor with the wedge off the disc, seen in current and speed."""
 
-    name = "motor"
     telemetry = ("current_a", "encoder_angle_rad")
     needs = "the voltage command, current and encoder angle"
     channels = ("current", "speed")  # measured and predicted, in this order
@@ -509,7 +508,6 @@ class FullModel(MotorModel):
     """``--model full``: the motor with the pad on the disc, the load spring k_theta on the shaft and
     the force following the angle statically (F = g theta), seen also in the load cell."""
 
-    name = "full"
     telemetry = MotorModel.telemetry + ("force_n",)
     needs = MotorModel.needs + " and force"
     channels = MotorModel.channels + ("force",)

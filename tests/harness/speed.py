@@ -106,8 +106,8 @@ def _forced_factor() -> float | None:
 
 # ------------------------------------------------------------------------- arming gate
 def arm_gate_settings(on_time_s: float | None, rate_hz: float) -> dict[str, object]:
-    """The arming gate of a guest run, as config settings (key -> value). The one place that
-    names the gate's keys.
+    """The arming gate of a test run (a guest's above all), as config settings (key -> value). The
+    one place in the tests that names the gate's keys.
 
     ``None``: arm at once. A guest may never give the loop the on-time stretch the rig's gate asks
     for (one CPU for the daemon, its log writer, the firmware-sim and candump: tens of overruns a
