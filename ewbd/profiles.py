@@ -56,8 +56,9 @@ class Profile:
         return PID(config.controller, config.dt_s)
 
 
-def step(force_n: float, at_s: float = STEP_DEFAULT_T_S) -> Profile:
-    return Profile(f"step:{force_n:g}@{at_s:g}", (0.0, at_s, at_s, at_s + STEP_TAIL_S), (0.0, 0.0, force_n, force_n))
+def step(force_n: float, at_s: float = STEP_DEFAULT_T_S, tail_s: float = STEP_TAIL_S) -> Profile:
+    """A step to ``force_n`` at ``at_s``, held for ``tail_s`` (tuning holds it for ``tuning.hold_s``)."""
+    return Profile(f"step:{force_n:g}@{at_s:g}", (0.0, at_s, at_s, at_s + tail_s), (0.0, 0.0, force_n, force_n))
 
 
 def programme(full_force_n: float = REFERENCE_FULL_FORCE_N) -> Profile:

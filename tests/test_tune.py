@@ -219,3 +219,14 @@ def test_tuning_schema_refuses_bad_bounds_naming_the_key():
         load_config(overrides=["tuning.bounds.kp=[1e-3, 1e-4]"])
     with pytest.raises(ConfigError, match="tuning.max_overshoot_pct"):
         load_config(overrides=["tuning.max_overshoot_pct=-1"])
+
+
+@pytest.mark.parametrize("args", [("tune", "--plot", "{d}/x.nope"), ("robustness", "--plot", "{d}/x.nope"),
+                                  ("tune", "--write", "{d}/missing/gains.yaml")])
+def test_bad_output_paths_are_refused_before_the_work(args, tmp_path):
+    """A bad --plot or --write path: one line, exit 2, before the search (nothing half-written)."""
+    cp = _ewbd(*(a.format(d=tmp_path) for a in args), timeout=120)
+    lines = cp.stderr.strip().splitlines()
+    assert cp.returncode == 2 and len(lines) == 1, cp.stderr
+    assert ("unknown extension" in lines[0]) or ("does not exist" in lines[0])
+    assert list(tmp_path.iterdir()) == []

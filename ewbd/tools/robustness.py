@@ -42,7 +42,7 @@ from ewbd.config import EwbdConfig, TuningParams
 from ewbd.controller import PID, ControllerParams
 from ewbd.profiles import STEP_DEFAULT_T_S, Profile, step
 from ewbd.tools.outputs import add_output_arguments
-from ewbd.tools.plotting import finish_figure
+from ewbd.tools.plotting import check_plot_path, finish_figure
 from sim_backend.model import continuous_model, zoh
 from sim_backend.params import PlantParams
 
@@ -343,6 +343,8 @@ def plot_robustness(config: EwbdConfig, rep: dict, path: str) -> None:
 def cmd_robustness(args) -> int:
     from ewbd.config import load_config
     config, _ = load_config(args.config, args.overrides)
+    if args.plot:  # a bad plot path before the work, not after it
+        check_plot_path(args.plot)
     mus = config.tuning.robustness_mu if args.mu is None else args.mu
     geometries = args.geometry or ["optimized", "normal"]
     rep = robustness(config, list(mus), list(geometries))

@@ -52,8 +52,8 @@ import numpy as np
 from ewbd.config import EwbdConfig, TuningParams
 from ewbd.controller import PID, ControllerParams
 from ewbd.errors import ConfigError, TuningInfeasible
-from ewbd.tools.outputs import add_output_arguments, refuse_existing, write_text
-from ewbd.tools.plotting import finish_figure
+from ewbd.tools.outputs import add_output_arguments, check_write_path, write_text
+from ewbd.tools.plotting import check_plot_path, finish_figure
 
 PENALTY = 1.0e3
 SIGNIFICANT_DIGITS = 4
@@ -593,8 +593,10 @@ def cmd_tune(args) -> int:
         extra.append(f"tuning.structure={args.structure}")
     config, _ = load_config(args.config, list(args.overrides) + extra)
     scenarios = scenarios_of(config, args.mu, args.geometry)
-    if args.write:
-        refuse_existing(args.write, args.force)  # before the search (the directory is tried when writing)
+    if args.write:  # bad output paths before the search, not after it
+        check_write_path(args.write, args.force)
+    if args.plot:
+        check_plot_path(args.plot)
     result = tune(config, scenarios, progress=sys.stderr.isatty() and not args.json)
     if not result["feasible"]["tuned"]:
         raise TuningInfeasible(infeasible_message(result))
