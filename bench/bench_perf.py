@@ -1,9 +1,11 @@
-"""Issue 12's figures, side by side in one run: alternating pairs, medians (not timed tests).
+"""Issues 12 and 19's figures, side by side in one run: alternating pairs, medians (not timed tests).
 
     .venv/bin/python bench/bench_perf.py                       # everything, ~6 min
     .venv/bin/python bench/bench_perf.py --only fast report    # the fast path only
     .venv/bin/python bench/bench_perf.py --only tick --before /tmp/ewbd-before   # the tick in process, ~40 s
     .venv/bin/python bench/bench_perf.py --before /tmp/ewbd-before   # also the tree before, pair by pair
+    .venv/bin/python bench/bench_perf.py --only rt --dma-latency-us 0   # also with a PM QoS request
+    .venv/bin/python bench/bench_perf.py --only rt --cpu-hog 1     # with `stress-ng --cpu 1` beside
     .venv/bin/python bench/bench_perf.py --json out.json
 
 Sections (each pair run one after the other, never at the same time; --pairs N, default 5):
@@ -18,7 +20,12 @@ Sections (each pair run one after the other, never at the same time; --pairs N, 
   tick) beside the share of cyclictest's samples beyond one period, ewbd's compute p50 and p99, and the
   CPU the loop thread and the writer process used over the run (from /proc: schedstat of the
   loop thread -- the one whose timer slack is 1 ns, which it sets itself -- and of the writer child, sampled 1 s in and just before the end, as a
-  share of one core; the loop's includes its spin).  Load average beside each pair.
+  share of one core; the loop's includes its spin).  Load average beside each pair.  Per phase
+  the summary's own p50/p99: read, supervise + update (read's end to write's start), write.
+  After and before alternate which runs first.  ``--dma-latency-us US``: each pair also runs
+  cyclictest with its own /dev/cpu_dma_latency request (without --default-system) and ewbd with
+  ``loop.realtime.cpu_dma_latency_us=US``.  ``--cpu-hog N``: ``stress-ng --cpu N`` runs beside
+  the whole section (started before it, stopped after).
 * ``fast``: pairs of whole processes, wall time around the subprocess as a user sees it:
   ``ewbd run --fast --profile programme --log FILE`` (30.5 s simulated), and the margin
   ``--duration 20.5`` minus ``--duration 0.5`` (20 s simulated per difference); the margin
@@ -34,7 +41,9 @@ Sections (each pair run one after the other, never at the same time; --pairs N, 
   run's own per-phase p50: compute, read, update, write), and the record's build alone
   (``timeit`` of the runner's log-one-tick call to a sink that keeps nothing, the best of 5).
   Both in CPU time of the child (``time.process_time``): on a busy machine wall time also
-  counts the waits for a CPU.
+  counts the waits for a CPU.  And a third run with each phase method of the runner wrapped in a
+  timer (``PHASES``: read, supervise, update + write, record, advance; ``rest`` is the loop's own
+  work between them), the p50 of each, the timer's own cost subtracted.
 
 With ``--before DIR`` (a checkout of the tree before, e.g. ``git archive REV | tar -x -C DIR``)
 every pair gets a third run, of DIR's ewbd on the same machine right after (PYTHONPATH=DIR,
@@ -43,10 +52,12 @@ the same venv); in ``rt`` it is compared with the same cyclictest run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -115,12 +126,15 @@ def _cpu_snapshot(pid: int) -> dict[str, float]:
     return out
 
 
-def run_ewbd_rt(fifo: bool, rate_hz: float, seconds: float, tmp: Path, tree: Path | None = None) -> dict:
+def run_ewbd_rt(fifo: bool, rate_hz: float, seconds: float, tmp: Path, tree: Path | None = None,
+                sets: tuple[str, ...] = ()) -> dict:
     log = tmp / "rt.mcap"
     cmd = ewbd_cmd() + ["run", "--profile", "programme", "--duration", repr(seconds), "--rate", repr(rate_hz),
                         "--log", str(log), "--overwrite", "--json"]
     if fifo:
         cmd += ["--set", "loop.realtime.sched_fifo_priority=80", "--set", "loop.realtime.mlockall=true"]
+    for kv in sets:
+        cmd += ["--set", kv]
     snaps: list[tuple[float, dict]] = []
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp, env=env_for(tree))
 
@@ -147,6 +161,8 @@ def run_ewbd_rt(fifo: bool, rate_hz: float, seconds: float, tmp: Path, tree: Pat
             "overruns": lp["overruns"], "ticks_executed": lp["ticks_executed"],
             "overrun_rate": lp["overruns"] / max(1, lp["ticks_executed"]),
             "compute_p50_us": lp["compute_us_p50"], "compute_p99_us": lp["compute_us_p99"],
+            # per phase (the summary's: update is supervise + update, from read's end to write's start)
+            **{f"{ph}_{q}_us": lp[f"{ph}_us_{q}"] for ph in ("read", "update", "write") for q in ("p50", "p99")},
             "final_state": lp["final_state"],
             "bytes_per_s": (lg.get("bytes_written") or 0) / seconds, "ticks_dropped": lg.get("ticks_dropped"),
             "spin_pct": lp.get("spin_s", 0.0) / seconds * 100.0,  # of one core: the hybrid wait's spin
@@ -155,38 +171,75 @@ def run_ewbd_rt(fifo: bool, rate_hz: float, seconds: float, tmp: Path, tree: Pat
 
 
 def section_rt(args, tmp: Path) -> dict:
+    """Per rate and policy, pairs: cyclictest, then ewbd after and before (alternating which goes
+    first), then with --dma-latency-us the same with the PM QoS request (cyclictest's own, ewbd's
+    ``loop.realtime.cpu_dma_latency_us``)."""
     exe = shutil.which("cyclictest")
     if exe is None:
         raise SystemExit("cyclictest not found (Debian rt-tests)")
     res = {}
+    before = Path(args.before).resolve() if args.before else None
     for rate in args.rates:
         interval_us = int(round(1e6 / rate))
         for policy in args.policies:
-            pairs = []
+            fifo, pairs = policy == "fifo", []
             for i in range(args.pairs):
                 la = load()
                 ct = run_cyclictest(exe, policy, 80, interval_us, args.seconds, None, tmp, True)
-                ew = run_ewbd_rt(policy == "fifo", rate, args.seconds, tmp)
-                share = ct["over_1_period"] / ct["cycles"]
-                pair = {"load": la, "cyclictest_p99_us": ct["p99_us"], "cyclictest_over_period": share,
-                        "ratio": ew["p99_us"] / max(ct["p99_us"], 1.0), **{f"ewbd_{k}": v for k, v in ew.items()}}
-                if args.before:  # the tree before, right after, against the same cyclictest run
-                    bf = run_ewbd_rt(policy == "fifo", rate, args.seconds, tmp, Path(args.before).resolve())
-                    pair.update({"before_ratio": bf["p99_us"] / max(ct["p99_us"], 1.0),
-                                 **{f"before_{k}": v for k, v in bf.items()}})
-                    print(f"  rt {rate:g} Hz {policy:5s} pair {i + 1}: before: ewbd p99 {bf['p99_us']:7.1f} us  ratio "
-                          f"{pair['before_ratio']:.2f}  overruns {bf['overruns']} ({bf['overrun_rate'] * 100:.3f} %)  "
-                          f"compute p50/p99 {bf['compute_p50_us']:.1f}/{bf['compute_p99_us']:.1f} us  CPU loop "
-                          f"{_pct(bf['cpu_loop_pct'])} writer "
-                          f"{_pct(bf['cpu_writer_pct'])}  {bf['bytes_per_s'] / 1000:.1f} kB/s", flush=True)
+                pair = {"load": la, "cyclictest_p99_us": ct["p99_us"],
+                        "cyclictest_over_period": ct["over_1_period"] / ct["cycles"]}
+                trees = [("ewbd", None)] + ([("before", before)] if before else [])
+                for name, tree in (trees if i % 2 == 0 else trees[::-1]):  # alternate which tree goes first
+                    run = run_ewbd_rt(fifo, rate, args.seconds, tmp, tree)
+                    pair.update({f"{name}_{k}": v for k, v in run.items()})
+                    pair["ratio" if name == "ewbd" else f"{name}_ratio"] = run["p99_us"] / max(ct["p99_us"], 1.0)
+                if args.dma_latency_us is not None:  # the PM QoS request: cyclictest's own, then ewbd's
+                    ctd = run_cyclictest(exe, policy, 80, interval_us, args.seconds, None, tmp, False)
+                    run = run_ewbd_rt(fifo, rate, args.seconds, tmp, None,
+                                      (f"loop.realtime.cpu_dma_latency_us={args.dma_latency_us}",))
+                    pair.update({"dma_cyclictest_p99_us": ctd["p99_us"],
+                                 "dma_cyclictest_over_period": ctd["over_1_period"] / ctd["cycles"],
+                                 **{f"dma_{k}": v for k, v in run.items()}})
                 pairs.append(pair)
-                print(f"  rt {rate:g} Hz {policy:5s} pair {i + 1}: load {la}  cyclictest p99 {ct['p99_us']:7.1f} us "
-                      f"(>1 period {share * 100:.3f} %)  ewbd p99 {ew['p99_us']:7.1f} us  ratio {pair['ratio']:.2f}  "
-                      f"overruns {ew['overruns']} ({ew['overrun_rate'] * 100:.3f} %)  compute p50/p99 "
-                      f"{ew['compute_p50_us']:.1f}/{ew['compute_p99_us']:.1f} us  CPU loop {_pct(ew['cpu_loop_pct'])} writer "
-                      f"{_pct(ew['cpu_writer_pct'])} (spin {ew['spin_pct']:.1f} %)  {ew['bytes_per_s'] / 1000:.1f} kB/s", flush=True)
+                print(f"  rt {rate:g} Hz {policy:5s} pair {i + 1} (load {la}): cyclictest p99 "
+                      f"{ct['p99_us']:.1f} us, >1 period {pair['cyclictest_over_period'] * 100:.3f} %", flush=True)
+                for name in ("ewbd", "before", "dma"):
+                    if f"{name}_p99_us" in pair:
+                        print("    " + _rt_line(name if name != "ewbd" else "after", pair, name), flush=True)
             res[f"{rate:g}/{policy}"] = {"pairs": pairs, "median": _medians(pairs)}
     return res
+
+
+@contextlib.contextmanager
+def cpu_hog(n: int):
+    """``stress-ng --cpu n`` (CPU-bound workers at SCHED_OTHER) while inside; nothing for n = 0."""
+    if n <= 0:
+        yield
+        return
+    exe = shutil.which("stress-ng")
+    if exe is None:
+        raise SystemExit("stress-ng not found (Debian stress-ng)")
+    proc = subprocess.Popen([exe, "--cpu", str(n), "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        time.sleep(1.0)  # its workers running
+        yield
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)  # its own session: the workers with it
+        proc.wait(10)
+
+
+def _rt_line(label: str, d: dict, key: str) -> str:
+    """One run's figures (``key``: ewbd, before or dma) from a pair or from the medians."""
+    g = lambda name: d[f"{key}_{name}"]  # noqa: E731
+    ct = f" (cyclictest with it: p99 {d['dma_cyclictest_p99_us']:.1f} us, >1 period " \
+         f"{d['dma_cyclictest_over_period'] * 100:.3f} %)" if key == "dma" else ""
+    return (f"{label:6s} lateness p50/p99 {g('p50_us'):.1f}/{g('p99_us'):.1f} us  overruns "
+            f"{g('overrun_rate') * 100:.3f} %  compute p50/p99 {g('compute_p50_us'):.1f}/{g('compute_p99_us'):.1f} us "
+            f"(read {g('read_p50_us'):.1f}/{g('read_p99_us'):.1f}, supervise+update {g('update_p50_us'):.1f}/"
+            f"{g('update_p99_us'):.1f}, write {g('write_p50_us'):.1f}/{g('write_p99_us'):.1f})  CPU loop "
+            f"{_pct(d.get(f'{key}_cpu_loop_pct'))} (spin {g('spin_pct'):.1f} %) writer "
+            f"{_pct(d.get(f'{key}_cpu_writer_pct'))}  {g('bytes_per_s') / 1000:.1f} kB/s{ct}")
 
 
 def _pct(x) -> str:
@@ -233,7 +286,7 @@ def startup_s(tree, tmp: Path) -> float:
     t0_ns = time.time_ns()
     p = subprocess.run(ewbd_cmd() + ["run", "--duration", "0.5", "--log", str(log), "--overwrite", "--json"],
                        capture_output=True, text=True, cwd=tmp, env=env_for(tree))
-    if p.returncode != 0:
+    if p.returncode != 0 and not log.exists():  # a run that never armed (the gate) still logged its first tick
         raise RuntimeError(p.stderr)
     from ewbd.mcaplog.reader import read_log  # this tree's reader reads both encodings
     first_ns = int(read_log(log)["/ewb/loop"].log_time[0])
@@ -326,6 +379,7 @@ def tick_child(n_ticks: int, record_calls: int) -> dict:
     t0 = time.process_time()  # CPU time: on a shared machine, wall time also counts the waits for a CPU
     rep = r.run()
     whole_ns = (time.process_time() - t0) / rep.ticks_executed * 1e9
+    phases = phase_p50_ns(runner(n_ticks, PackingSink()))
     r = runner(200, LogSink())
     r.run()  # armed, with a sample: the record of an armed tick
     s = r.cycle.sample
@@ -335,7 +389,51 @@ def tick_child(n_ticks: int, record_calls: int) -> dict:
     p50 = {name: float(np.median(np.asarray(getattr(rep, f"{name}_us"), dtype=float)))
            for name in ("compute", "read", "update", "write")}
     return {"tick_whole_ns": whole_ns, "record_build_ns": record_ns,
-            **{f"{name}_p50_ns": v * 1e3 for name, v in p50.items()}}
+            **{f"{name}_p50_ns": v * 1e3 for name, v in p50.items()},
+            **{f"phase_{name}_p50_ns": v for name, v in phases.items()}}
+
+
+#: the tick's phases as LoopRunner.run calls them (docs/architecture.md, "The tick"): method, name
+PHASES = (("_read", "read"), ("_supervise", "supervise"), ("_update_and_write", "update+write"),
+          ("_record", "record"), ("_advance", "advance"))
+
+
+def phase_p50_ns(r) -> dict[str, float]:
+    """Each phase's p50 in ns, from a run whose phase methods are wrapped in a timer (the run fetches
+    them from the instance), the timer's own cost around a no-op subtracted; ``rest`` is the loop's
+    own work between them (wait, flags, the perf_counter calls), from the whole tick's p50.  Wall time
+    per tick (perf_counter), so a median: the ticks a busy machine preempts fall in the tail."""
+    import numpy as np
+    pc = time.perf_counter
+    laps: dict[str, list[float]] = {}
+
+    def timed(fn, lap):
+        def phase(*args):
+            t = pc()
+            v = fn(*args)
+            lap(pc() - t)
+            return v
+        return phase
+
+    for method, name in PHASES:
+        setattr(r, method, timed(getattr(r, method), laps.setdefault(name, []).append))
+    ends: list[float] = []
+    advance = r._advance  # the last phase: a tick ends with it
+
+    def tick_end(*args):
+        advance(*args)
+        ends.append(pc())
+    r._advance = tick_end
+    r.run()
+    noop: list[float] = []
+    f = timed(lambda *a: None, noop.append)
+    for _ in range(20_000):
+        f(1, 2, 3, 4)
+    cost = float(np.median(noop))  # one timer around a call: paid by each phase, and by the tick once more
+    out = {name: max(0.0, float(np.median(v)) - cost) * 1e9 for name, v in laps.items()}
+    out["tick"] = (float(np.median(np.diff(ends))) - (len(PHASES) + 1) * cost) * 1e9
+    out["rest"] = max(0.0, out["tick"] - sum(out[name] for _, name in PHASES))
+    return out
 
 
 def section_tick(args) -> dict:
@@ -365,6 +463,11 @@ def main() -> int:
     ap.add_argument("--only", nargs="+", choices=["rt", "fast", "startup", "report", "tick"],
                     default=["rt", "fast", "startup", "report", "tick"])
     ap.add_argument("--before", metavar="DIR", help="also run the tree in DIR (before), pair by pair")
+    ap.add_argument("--dma-latency-us", type=int, metavar="US",
+                    help="rt: each pair also runs cyclictest with its own /dev/cpu_dma_latency request and ewbd "
+                         "with loop.realtime.cpu_dma_latency_us=US")
+    ap.add_argument("--cpu-hog", type=int, default=0, metavar="N",
+                    help="rt: `stress-ng --cpu N` beside every run of the section (stopped after it)")
     ap.add_argument("--json", metavar="FILE")
     ap.add_argument("--tick-child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--tick-ticks", type=int, default=30_000, help="ticks of each in-process loop run (tick)")
@@ -383,8 +486,11 @@ def main() -> int:
             print(f"the tick in process ({args.tick_ticks} ticks of --fast, no writer process):", flush=True)
             res["tick"] = section_tick(args)
         if "rt" in args.only:
-            print(f"real time, {args.seconds:g} s runs, full logging:", flush=True)
-            res["rt"] = section_rt(args, tmp)
+            hog = f", `stress-ng --cpu {args.cpu_hog}` beside" if args.cpu_hog else ""
+            print(f"real time, {args.seconds:g} s runs, full logging{hog}:", flush=True)
+            with cpu_hog(args.cpu_hog):
+                res["rt"] = section_rt(args, tmp)
+            res["rt_cpu_hog"] = args.cpu_hog
     res["load_at_end"] = load()
     print_summary(res)
     if args.json:
@@ -403,29 +509,22 @@ def print_summary(res: dict) -> None:
               "  ".join(f"{t} {v:,.0f}" for t, v in pr["fast_log_bytes_per_s"].items()))
     tick = res.get("tick")
     if tick:
-        for key, name in (("tick_whole_ns", "tick in process, CPU (ns)"),
-                          ("record_build_ns", "record build alone (ns)"),
-                          ("compute_p50_ns", "compute p50 (ns)"), ("read_p50_ns", "read p50 (ns)"),
-                          ("update_p50_ns", "update p50 (ns)"), ("write_p50_ns", "write p50 (ns)")):
-            vals = {t: d["median"][key] for t, d in tick.items()}
-            ratio = f"  after/before {vals['after'] / vals['before']:.3f}" if "before" in vals else ""
+        rows = [("tick_whole_ns", "tick in process, CPU (ns)"), ("record_build_ns", "record build alone (ns)"),
+                ("compute_p50_ns", "compute p50 (ns)"), ("read_p50_ns", "read p50 (ns)"),
+                ("update_p50_ns", "update p50 (ns)"), ("write_p50_ns", "write p50 (ns)")]
+        rows += [(f"phase_{name}_p50_ns", f"phase {name} p50 (ns)") for name in [n for _, n in PHASES] + ["rest", "tick"]]
+        for key, name in rows:
+            vals = {t: d["median"][key] for t, d in tick.items() if key in d["median"]}
+            ratio = f"  after/before {vals['after'] / vals['before']:.3f}" if "before" in vals and vals["before"] else ""
             print(f"  {name:34s} " + "  ".join(f"{t} {v:.0f}" for t, v in vals.items()) + ratio)
     for key, d in res.get("rt", {}).items():
         m = d["median"]
-        print(f"  rt {key:12s} cyclictest p99 {m['cyclictest_p99_us']:7.1f} us  ewbd p99 {m['ewbd_p99_us']:7.1f} us  "
-              f"ratio {m['ratio']:.2f}  overruns {m['ewbd_overrun_rate'] * 100:.3f} % vs cyclictest >1 period "
-              f"{m['cyclictest_over_period'] * 100:.3f} %  compute p50/p99 {m['ewbd_compute_p50_us']:.1f}/"
-              f"{m['ewbd_compute_p99_us']:.1f} us  "
-              f"CPU loop {_pct(m.get('ewbd_cpu_loop_pct'))} (spin {m['ewbd_spin_pct']:.1f} %) writer "
-              f"{_pct(m.get('ewbd_cpu_writer_pct'))}  "
-              f"{m['ewbd_bytes_per_s'] / 1000:.1f} kB/s")
-        if "before_p99_us" in m:
-            print(f"  rt {key:12s} before: ewbd p99 {m['before_p99_us']:7.1f} us  ratio {m['before_ratio']:.2f}  overruns "
-                  f"{m['before_overrun_rate'] * 100:.3f} %  compute p50/p99 {m['before_compute_p50_us']:.1f}/"
-                  f"{m['before_compute_p99_us']:.1f} us  CPU loop "
-                  f"{_pct(m.get('before_cpu_loop_pct'))} writer {_pct(m.get('before_cpu_writer_pct'))}  "
-                  f"{m['before_bytes_per_s'] / 1000:.1f} kB/s")
-
+        print(f"  rt {key:12s} (medians of the pairs) cyclictest p99 {m['cyclictest_p99_us']:.1f} us, >1 period "
+              f"{m['cyclictest_over_period'] * 100:.3f} %; ewbd p99 ratio {m['ratio']:.2f}"
+              + (f" (before {m['before_ratio']:.2f})" if "before_ratio" in m else ""))
+        for name in ("ewbd", "before", "dma"):
+            if f"{name}_p99_us" in m:
+                print("      " + _rt_line(name if name != "ewbd" else "after", m, name))
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -5,6 +5,8 @@
 loop:
   rate_hz: 1000.0
   auto_arm: false                # `ewbd serve` never arms by itself anyway: `ewbctl arm`
+  arm_gate:                      # `ewbctl arm` waits (service.arm_wait_s) for an on-time loop (README: Arming)
+    window_s: 1.0                # over the last second: at most 1 % of the ticks overran, no gap > 5 periods
   status_interval_s: 0.25        # also the period of the STATUS= line in `systemctl status ewbd`
   realtime:                      # allowed by the unit: LimitRTPRIO=90, LimitMEMLOCK=infinity, CAP_SYS_NICE/IPC_LOCK
     sched_fifo_priority: 80      # the loop thread only (the control socket thread stays SCHED_OTHER)

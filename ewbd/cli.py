@@ -1,4 +1,9 @@
-"""The ``ewbd`` command line. Every EwbdError becomes one line on stderr and its exit status."""
+"""The ``ewbd`` command line. Every EwbdError becomes one line on stderr and its exit status.
+
+SIGINT and SIGTERM are caught first, before any heavy import (``EarlySignals``): `ewbd run` and
+`ewbd serve` honour one as soon as their loop runs (safe state, log closed, exit 0); every other
+command gets it back as it always did (KeyboardInterrupt: 130; SIGTERM: the process ends).
+"""
 from __future__ import annotations
 
 import argparse
@@ -8,6 +13,7 @@ import sys
 from pathlib import Path
 
 from ewbd.errors import EwbdError
+from ewbd.loop.stop_signals import EarlySignals
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -114,11 +120,11 @@ def _live_view(args) -> tuple[str, int] | None:
     return (args.live_host or "127.0.0.1", port)
 
 
-def cmd_run(args) -> int:
+def cmd_run(args, early: EarlySignals | None = None) -> int:
     from datetime import datetime, timezone
 
     from ewbd import daemon
-    from ewbd.errors import RunFaulted
+    from ewbd.errors import NeverArmed, RunFaulted
     from ewbd.programmes import parse_programme
     config, raw = _load(args, _rate(args))
     profile = parse_programme(args.profile)
@@ -137,7 +143,7 @@ def cmd_run(args) -> int:
                              log_path=log, fast=args.fast, live=sys.stderr.isatty() and not args.json,
                              config_file=args.config, overwrite=args.overwrite, live_view=live_view)
     try:
-        summary = daemon.run(config, raw, opts)
+        summary = daemon.run(config, raw, opts, early=early)
     finally:
         _remove_empty(created)  # a run refused before its log was created leaves no directory either
     log_data = summary.pop("log_data", None)  # the ticks the writer wrote (None: too long a run to keep)
@@ -152,9 +158,13 @@ def cmd_run(args) -> int:
         print(daemon.format_summary(summary))
         if "steps" in summary:
             print(format_table([s.metrics for s in steps], notes=[s.note for s in steps]))
-    if summary["loop"]["final_state"] == "fault":
-        print(f"ewbd: error: run ended in fault: {summary['loop']['fault_cause']}", file=sys.stderr)
+    lp = summary["loop"]
+    if lp["final_state"] == "fault":
+        print(f"ewbd: error: run ended in fault: {lp['fault_cause']}", file=sys.stderr)
         return RunFaulted.exit_code
+    if lp["ended"].startswith("never armed"):  # its programme never ran: not a success (README: Exit statuses)
+        print(f"ewbd: error: run {lp['ended']}", file=sys.stderr)
+        return NeverArmed.exit_code
     return 0
 
 
@@ -178,7 +188,7 @@ def cmd_report(args) -> int:
     return 0
 
 
-def cmd_serve(args) -> int:
+def cmd_serve(args, early: EarlySignals | None = None) -> int:
     from ewbd.service import DEFAULT_CONFIG
     from ewbd.service.serve import Service
     if args.config is None:
@@ -187,7 +197,7 @@ def cmd_serve(args) -> int:
     socket_path = args.socket or os.environ.get("EWBD_SOCKET")
     config, raw = _load(args, [f"service.socket={json.dumps(socket_path)}"] if socket_path else [])
     svc = Service(config, raw, args.backend or config.service.backend, args.channel, args.config)
-    result = svc.serve()
+    result = svc.serve(early=early)
     print(f"ewbd serve: stopped ({result['stopped_by'] or 'end'}), state {result['final_state']}, "
           f"{result['ticks']} ticks, last log {result['log']}"
           + (f"; live view {result['live'].get('url')}: {result['live'].get('ticks_published', 0)} ticks published, "
@@ -344,7 +354,7 @@ BUILT_IN_PARSERS = (_add_design_parser, _add_run_parser, _add_serve_parser, _add
 #: and `ewbd report` do not pay for them at start-up
 LAZY_COMMANDS = {"tune": "ewbd.tools.tune", "robustness": "ewbd.tools.tune", "identify": "ewbd.tools.identify", "motor-curve": "ewbd.tools.identify",
                  "replay": "ewbd.tools.replay", "can-export": "ewbd.tools.can_export",
-                 "check": "ewbd.check.command"}
+                 "check": "ewbd.check.command", "campaign": "ewbd.campaign.command"}
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -360,24 +370,48 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+#: the commands whose loop honours a stop signal caught before it ran (``EarlySignals``)
+_LOOP_COMMANDS = (cmd_run, cmd_serve)
+
+
+def main(argv: list[str] | None = None, early: EarlySignals | None = None) -> int:
+    """``early``: stop signals the caller installed first (``entry``), else installed here, before
+    anything else, and restored on return."""
+    own_signals = early is None
+    if early is None:
+        early = EarlySignals().install()
+    try:
+        return _main(argv, early)
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        if own_signals:
+            early.restore()
+
+
+def _main(argv: list[str] | None, early: EarlySignals) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     first = argv[0] if argv else None
-    parser = build_parser(None if first in ("-h", "--help") else first)
-    known = set(parser._subparsers._group_actions[0].choices) | set(LAZY_COMMANDS)  # noqa: SLF001
-    if not argv or (argv[0] not in known and argv[0] not in ("-h", "--help")):
-        argv = ["run"] + argv  # `ewbd` alone means `ewbd run`
-    args = parser.parse_args(argv)
-    if not hasattr(args, "func"):
+    try:
+        parser = build_parser(None if first in ("-h", "--help") else first)
+        known = set(parser._subparsers._group_actions[0].choices) | set(LAZY_COMMANDS)  # noqa: SLF001
+        if not argv or (argv[0] not in known and argv[0] not in ("-h", "--help")):
+            argv = ["run"] + argv  # `ewbd` alone means `ewbd run`
+        args = parser.parse_args(argv)
+    except BaseException:
+        early.release()  # --help, a usage error: a signal meanwhile acts as it always did
+        raise
+    func = getattr(args, "func", None)  # None: no command given (`ewbd -h` style)
+    if func not in _LOOP_COMMANDS:
+        early.release()
+    if func is None:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
+        return int((func(args, early) if func in _LOOP_COMMANDS else func(args)) or 0)
     except EwbdError as exc:
         print(f"ewbd: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        return 130
 
 
 def entry() -> None:
@@ -385,9 +419,10 @@ def entry() -> None:
     teardown -- collecting numpy, scipy, pydantic and cantools takes ~0.1 s of every command --
     once the other threads are done, the exit handlers (the log writer's close among them) have
     run and the output is flushed."""
+    early = EarlySignals().install()  # first of all: a stop from here on ends a run cleanly
     import atexit
     import threading
-    code = main()
+    code = main(early=early)
     for t in threading.enumerate():  # what a normal exit waits for
         if t is not threading.main_thread() and not t.daemon:
             t.join()

@@ -99,12 +99,22 @@ MAX_RATE_HZ = 20000.0
 COMMANDS_PER_WATCHDOG = 2  # one lost or late command frame never trips the driver's watchdog
 
 
+class ArmGateParams(BaseModel):
+    """The arming gate (ewbd/loop/arm_gate.py): the loop arms only while, over the last ``window_s``,
+    at most ``max_overrun_share`` of its ticks overran and no gap between two ticks exceeded
+    ``max_gap_periods`` periods. A simulated clock (--fast) is on time by construction."""
+
+    model_config = _STRICT
+    window_s: float = Field(ge=0, le=60, description="judged over the loop's last window_s (0: no gate, arm at once)")
+    max_overrun_share: float = Field(ge=0, le=1, description="overrun ticks / ticks executed, over the window")
+    max_gap_periods: int = Field(ge=1, description="longest gap between two executed ticks, in periods (1: none skipped)")
+
+
 class LoopParams(BaseModel):
     model_config = _STRICT
     rate_hz: float = Field(gt=0, le=MAX_RATE_HZ, description="range: EwbdConfig.rate_range_hz")
     auto_arm: bool = Field(description="`ewbd run` arms by itself once the driver is healthy")
-    arm_after_ticks: int = Field(ge=0, description="arming waits for this many consecutive ticks without an "
-                                 "overrun (0: no wait); auto-arm too")
+    arm_gate: ArmGateParams
     realtime: RealtimeParams
     status_interval_s: float = Field(gt=0, description="live status line / notify STATUS period")
 
@@ -143,6 +153,8 @@ class SafetyParams(BaseModel):
     plausibility_band_fraction: float = Field(ge=0, description="... plus this fraction of the force")
     plausibility_time_s: float = Field(ge=0, description="residual beyond the band for this long faults")
     max_consecutive_overruns: int = Field(ge=1)
+    experiment_force_margin_n: float = Field(gt=0, description="an open-loop experiment's force beyond its plan "
+                                                               "(0 N off the disc) by more than this stops it")
 
 
 SETTABLE_KEYS = ("controller.kp", "controller.ki", "controller.kd", "controller.tf",
@@ -162,6 +174,8 @@ class ServiceParams(BaseModel):
     client_timeout_s: float = Field(gt=0)
     max_requests_per_s: float = Field(gt=0, description="all clients together: bounds the server's share of the GIL")
     request_timeout_s: float = Field(gt=0, description="how long a request waits for the loop to apply it")
+    arm_wait_s: float = Field(gt=0, description="`ewbctl arm` waits this long for a closed arming gate "
+                                                "(below request_timeout_s: the reply must come first)")
     min_setpoint_n: float
     max_setpoint_n: float
     max_profile_points: int = Field(ge=2)
@@ -184,6 +198,9 @@ class ServiceParams(BaseModel):
     def _check(self) -> "ServiceParams":
         if self.min_setpoint_n > self.max_setpoint_n:
             raise ValueError("min_setpoint_n must not exceed max_setpoint_n")
+        if self.arm_wait_s >= self.request_timeout_s:
+            raise ValueError(f"arm_wait_s {self.arm_wait_s:g} s must be below request_timeout_s "
+                             f"{self.request_timeout_s:g} s (a deferred arm answers before the request times out)")
         for key, (lo, hi) in self.settable.items():
             if key not in SETTABLE_KEYS:
                 raise ValueError(f"settable: {key!r} cannot change while running (allowed: {', '.join(SETTABLE_KEYS)})")
@@ -415,12 +432,53 @@ def merge_config(base: dict, over: dict) -> dict:
     return out
 
 
+#: keys a config may no longer set -> what took their place (a config that sets one is refused, naming it)
+RETIRED_KEYS = {
+    "loop.arm_after_ticks": "arming waits for the arming gate, judged over a window: loop.arm_gate.window_s "
+                            "(0: arm at once), loop.arm_gate.max_overrun_share, loop.arm_gate.max_gap_periods "
+                            "(README: Arming)",
+}
+
+
+_ABSENT = object()
+
+
+def _retired(key: str) -> ConfigError:
+    return ConfigError(f"config key '{key}': no longer a setting: {RETIRED_KEYS[key]}")
+
+
+def without_retired(data: dict) -> dict:
+    """A recorded config (a log's metadata) as today's schema reads it: the retired keys left out,
+    so that an old log still replays (a config a user gives is refused instead, naming them)."""
+    out = copy.deepcopy(data)
+    for key in RETIRED_KEYS:
+        *parents, leaf = key.split(".")
+        node: Any = out
+        for part in parents:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(leaf, None)
+    return out
+
+
+def _refuse_retired(data: dict) -> None:
+    """A retired key (``RETIRED_KEYS``) anywhere in the plain config: one line naming what replaced it."""
+    for key in RETIRED_KEYS:
+        node: Any = data
+        for part in key.split("."):
+            node = node.get(part, _ABSENT) if isinstance(node, dict) else _ABSENT
+        if node is not _ABSENT:
+            raise _retired(key)
+
+
 def apply_set(data: dict, assignment: str) -> None:
     """One ``--set KEY=VALUE`` into the plain config dict ``data``, in place: the dotted key must
     exist already (an unknown key is named with what is allowed there); the value is YAML."""
     key, sep, raw = assignment.partition("=")
     if not sep or not key:
         raise ConfigError(f"--set {assignment!r}: expected KEY=VALUE, e.g. plant.mu=0.4")
+    if key in RETIRED_KEYS:
+        raise _retired(key)
     parts = key.split(".")
     node = data
     for i, part in enumerate(parts[:-1]):
@@ -471,6 +529,7 @@ def _first_non_finite(node: Any, path: str = "") -> tuple[str, float] | None:
 def build_config(data: Any, source: str = "config") -> EwbdConfig:
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping of sections (plant, controller, loop, ...)")
+    _refuse_retired(data)
     bad = _first_non_finite(data)
     if bad is not None:
         raise ConfigError(f"config key '{bad[0]}': must be a finite number (got {bad[1]!r})")

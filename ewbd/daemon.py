@@ -54,7 +54,24 @@ def loop_summary(rep: LoopReport, rate_hz: float) -> dict:
             "read_us_p99": _pctl(rep.read_us, 99), "update_us_p50": _pctl(rep.update_us, 50),
             "update_us_p99": _pctl(rep.update_us, 99), "write_us_p50": _pctl(rep.write_us, 50),
             "write_us_p99": _pctl(rep.write_us, 99),
-            "final_state": rep.final_state, "fault_cause": rep.fault_cause, "stopped_by": rep.stopped_by}
+            "final_state": rep.final_state, "fault_cause": rep.fault_cause, "stopped_by": rep.stopped_by,
+            "never_armed": rep.never_armed}
+
+
+def run_ended(rep: LoopReport, opts: RunOptions, auto_arm: bool) -> str:
+    """How the run ended, the summary's ``ended`` (README: Exit statuses), first match:
+    ``fault: KIND: CAUSE`` (exit 1), ``signal SIGTERM`` (0), ``never armed: WHY`` (4, ``NeverArmed``),
+    ``disarmed: loop.auto_arm is off`` (0: a disarmed recording, as configured), ``duration`` (0:
+    --duration elapsed), ``programme end`` (0: the programme ran its length)."""
+    if rep.final_state == "fault":
+        return f"fault: {rep.fault_kind}: {rep.fault_cause}"
+    if rep.stopped_by:
+        return f"signal {rep.stopped_by}"
+    if rep.never_armed is not None:
+        return f"never armed: {rep.never_armed}"
+    if not auto_arm:
+        return "disarmed: loop.auto_arm is off"
+    return "duration" if opts.duration_s is not None else "programme end"
 
 
 def check_profile_limits(profile: Profile, config: EwbdConfig) -> None:
@@ -77,18 +94,22 @@ def _checked_duration(config: EwbdConfig, opts: RunOptions) -> float:
     return duration
 
 
-def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
-    """Run the daemon; returns the summary (its loop.final_state tells whether it ended in a fault)."""
+def run(config: EwbdConfig, raw_config: dict, opts: RunOptions, early: EarlySignals | None = None) -> dict:
+    """Run the daemon; returns the summary (its loop.ended tells how the run ended). ``early``: the
+    stop signals the command line installed first (restored by it); else they are installed here."""
     profile = opts.profile
     duration = _checked_duration(config, opts)
     warnings = list(config.plant.warnings())
-    early = EarlySignals().install()  # a stop while the backend opens must still finalize the log
+    own_signals = early is None
+    if early is None:
+        early = EarlySignals().install()  # a stop while the backend opens must still finalize the log
     if opts.log_path is not None:  # the writer's interpreter and imports overlap the backend's opening
         start_ahead()
     try:
         driver = open_backend(config, opts.backend, opts.channel, opts.fast)
     except BaseException:
-        early.restore()
+        if own_signals:
+            early.restore()
         raise
     sink = NullSink()
     view = None
@@ -109,7 +130,8 @@ def run(config: EwbdConfig, raw_config: dict, opts: RunOptions) -> dict:
         rep = _run_notified(runner, config, opts, warnings, early)
     finally:
         stats = safe_close(driver, sink)
-        early.restore()  # only now: a stop signal until here must not kill a log being closed
+        if own_signals:
+            early.restore()  # only now: a stop signal until here must not kill a log being closed
         live = view.stop() if view is not None else None
     # the run's own speed: from the loop's start until the last tick is in the file
     rep.wall_s = time.perf_counter() - runner.wall0_s
@@ -142,6 +164,7 @@ def run_summary(opts: RunOptions, config: EwbdConfig, warnings: list[str], runne
                "events": [{"t_s": t - runner.start_s, "level": lv, "name": n, "message": m}
                           for t, lv, n, m in rep.events if lv >= WARNING or n == "state"][-200:]}
     summary["loop"]["spin_s"] = runner.clock.spin_s  # CPU time the hybrid wait spun (ewbd.loop.clock)
+    summary["loop"]["ended"] = run_ended(rep, opts, config.loop.auto_arm)
     counters = runner.driver.counters()
     if counters:
         summary["driver"] = counters
@@ -166,7 +189,9 @@ def format_summary(summary: dict) -> str:
              f"  ticks executed {lp['ticks_executed']} of {lp['ticks']}; wall time loop + log {lp['wall_s']:.3f} s "
              f"({lp['realtime_factor']:.1f}x real time)",
              f"  state at the end: {lp['final_state']}" + (f" ({lp['fault_cause']})" if lp["fault_cause"] else "")
-             + "; on exit 0 V commanded, then the output disabled"]
+             + "; on exit 0 V commanded, then the output disabled",
+             f"  ended: {lp['ended']}" + (f" (it had not armed: {lp['never_armed']})"
+                                          if lp["never_armed"] and not lp["ended"].startswith("never armed") else "")]
     lg = summary.get("logger")
     if lg:
         lines.append(f"  log: {summary['log']}: {lg['ticks_logged']} ticks, {lg['bytes_written']} bytes, "

@@ -1,10 +1,11 @@
 """Error types. The CLI turns each into a one-line message and a documented exit status.
 
 Exit statuses (documented in the README):
-    0  success
+    0  success (`ewbd run`: the programme ran to its end, --duration elapsed, or SIGINT/SIGTERM)
     1  the run ended in a fault (safe state reached)
     2  bad input: configuration, profile, path, design that self-locks, missing CAN interface
     3  runtime failure outside the loop (backend lost, writer failed)
+    4  `ewbd run` never armed: its programme never ran (the driver refused, or the loop was not on time)
 """
 from __future__ import annotations
 
@@ -53,3 +54,9 @@ class RunFaulted(EwbdError):
     """The run ended in the safe state because of a fault."""
 
     exit_code = 1
+
+
+class NeverArmed(EwbdError):
+    """`ewbd run` ended without arming: the programme never ran (the message says why and what to change)."""
+
+    exit_code = 4

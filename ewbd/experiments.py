@@ -34,6 +34,17 @@ within ``CONTACT_MARGIN_RAD`` of pad contact, or when the configured model has n
 identify the motor in). The configured travel (``safety.min/max_travel_rad``) is the
 safety layer's at run time, as for every run: past it the loop faults into the safe state.
 
+Held to its plan at run time. The model's prediction is only as good as the model and the
+rig's timing: a driver board that takes its steps late holds one level for longer than
+planned (a stalled firmware-sim catches up with the command it has at that moment), and an
+open-loop programme then drifts, in the guest of issue 19 onto the disc (5,223 N). So an
+experiment declares what it planned (``PlannedEnvelope``: the force, 0 N off the disc, and the
+motor angle it moves through, from its start, as predicted on the model), and the safety
+layer's ``experiment`` detection stops the run (the safe state, a latched fault naming the
+experiment and the value) as soon as the measured force exceeds the plan by
+``safety.experiment_force_margin_n`` or the angle leaves the predicted range widened by
+``CONTACT_MARGIN_RAD``, which by the check above ends at or short of pad contact.
+
 Documented limits: |amplitude| <= the controller's output limits and <= ``MAX_AMPLITUDE_V``;
 duration <= ``MAX_DURATION_S``; clock and step periods >= 2 loop periods (checked when the
 controller is made, against ``loop.rate_hz``).
@@ -42,6 +53,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 from ewbd.errors import ConfigError, ProfileError
 from ewbd.profiles import Profile
@@ -50,10 +62,12 @@ from sim_backend.table import piecewise_linear
 EXPERIMENTS = ("ident-steps", "ident-prbs", "ident-ramp")
 MAX_AMPLITUDE_V = 12.0
 MAX_DURATION_S = 60.0
-#: the predicted motor angle must stay this far short of pad contact (and inside the min travel)
+#: the predicted motor angle must stay this far short of pad contact (and inside the min travel);
+#: also the default of every experiment's ``angle_margin_rad`` (the guard's, module doc)
 CONTACT_MARGIN_RAD = 10.0
 
-# (key, default) per experiment; every value a float (seed an integer)
+# (key, default) per experiment; every value a float (seed an integer); each also takes
+# angle_margin_rad (``_GUARD``): how far the angle may leave the predicted range before the guard stops the run
 _DEFAULTS: dict[str, dict[str, float]] = {
     # levels amplitude_v * (1/3, 2/3, 1), each as +L, -L, -L, +L for step_s, then step_s at 0 V
     # on_disc=1: the pad on the disc (for `ewbd identify --model full`): unipolar steps 0 -> L -> 0
@@ -64,6 +78,23 @@ _DEFAULTS: dict[str, dict[str, float]] = {
     # triangle 0 -> +a -> 0 -> -a -> 0, each leg ramp_s: quasi-static speed, for the friction
     "ident-ramp": {"amplitude_v": 1.0, "ramp_s": 0.5, "duration_s": 4.5, "tail_s": 0.5},
 }
+_GUARD = {"angle_margin_rad": CONTACT_MARGIN_RAD}
+
+
+@dataclass(frozen=True)
+class PlannedEnvelope:
+    """What an open-loop experiment planned, that the safety layer holds it to (module doc).
+
+    ``planned_max_force_n``: the largest |force| the programme plans (0: the pad off the disc);
+    ``planned_angle_rad``: the motor angle it moves through, relative to where the run started
+    (the configured model's prediction), or None where it plans no angle (the pad on the disc:
+    the angle follows the force); ``angle_margin_rad``: how far beyond that range the angle may go.
+    """
+
+    experiment: str
+    planned_max_force_n: float
+    planned_angle_rad: tuple[float, float] | None
+    angle_margin_rad: float
 
 
 class _Noted:
@@ -97,9 +128,20 @@ class Experiment(Profile):
     def amplitude_v(self) -> float:
         return max(abs(v) for v in self.voltage_values_v)
 
+    @property
+    def angle_margin_rad(self) -> float:
+        return dict(self.settings)["angle_margin_rad"]
+
     def make_controller(self, config) -> "VoltageProgramme":
         check_experiment(self, config)
         return VoltageProgramme(self, config.controller.output_min_v, config.controller.output_max_v)
+
+    def planned_envelope(self, config) -> PlannedEnvelope:
+        """What this experiment plans on the configured rig (checked first: ``check_experiment``)."""
+        check_experiment(self, config)
+        if not self.off_disc:  # the pad on the disc: the static force of the largest level, no angle
+            return PlannedEnvelope(self.name, _static_force_n(self, config), None, self.angle_margin_rad)
+        return PlannedEnvelope(self.name, 0.0, predicted_angle_range_rad(self, config), self.angle_margin_rad)
 
 
 class VoltageProgramme:
@@ -205,7 +247,7 @@ _TABLE = {"ident-steps": _steps, "ident-prbs": _prbs, "ident-ramp": _ramp}
 
 def _settings(kind: str, settings: dict[str, float]) -> dict[str, float]:
     """The defaults of ``kind`` with ``settings`` in, each checked (``ProfileError`` naming the key)."""
-    s = dict(_DEFAULTS[kind])
+    s = {**_DEFAULTS[kind], **_GUARD}
     for k, v in settings.items():
         if k not in s:
             raise ProfileError(f"profile {kind}: unknown setting {k!r} (allowed: {', '.join(s)})")
@@ -220,6 +262,8 @@ def _settings(kind: str, settings: dict[str, float]) -> dict[str, float]:
     key = _PERIOD_KEY[kind]
     if not s[key] > 0:
         raise ProfileError(f"profile {kind}: {key} must be > 0")
+    if not s["angle_margin_rad"] > 0:
+        raise ProfileError(f"profile {kind}: angle_margin_rad must be > 0")
     return s
 
 
@@ -251,7 +295,7 @@ def parse_experiment(spec: str) -> Experiment:
             settings[k.strip()] = float(v)
         except ValueError:
             raise ProfileError(f"profile {spec!r}: expected {kind}[:KEY=VALUE,...], e.g. "
-                               f"{kind}:amplitude_v=2 (keys: {', '.join(_DEFAULTS[kind])})") from None
+                               f"{kind}:amplitude_v=2 (keys: {', '.join({**_DEFAULTS[kind], **_GUARD})})") from None
         if not math.isfinite(settings[k.strip()]):
             raise ProfileError(f"profile {spec!r}: {k.strip()} must be a finite number")
     return build(kind, settings)
@@ -259,17 +303,28 @@ def parse_experiment(spec: str) -> Experiment:
 
 def predicted_angle_range_rad(exp: Experiment, config) -> tuple[float, float]:
     """Motor angle range (from rest) of the programme on the configured model, off the disc."""
+    c = config.controller
+    return _predicted_range(exp, config.plant, config.dt_s, c.output_min_v, c.output_max_v)
+
+
+@lru_cache(maxsize=8)  # the check and the plan ask for the same prediction (~0.1-0.3 s of Python)
+def _predicted_range(exp: Experiment, plant, dt: float, umin: float, umax: float) -> tuple[float, float]:
     from sim_backend.model import continuous_model, zoh
-    dt = config.dt_s
-    ad, bd = zoh(continuous_model(config.plant, in_contact=False), dt)
+    ad, bd = zoh(continuous_model(plant, in_contact=False), dt)
     x = [0.0] * 5
     lo = hi = 0.0
     n = int(exp.duration_s / dt + 1e-9) + 1
     for k in range(n):
-        u = min(max(exp.voltage_at(k * dt), config.controller.output_min_v), config.controller.output_max_v)
+        u = min(max(exp.voltage_at(k * dt), umin), umax)
         x = list(ad @ x + bd[:, 0] * u)
         lo, hi = min(lo, x[2]), max(hi, x[2])
-    return lo, hi
+    return float(lo), float(hi)
+
+
+def _static_force_n(exp: Experiment, config) -> float:
+    """The clamping force the largest level of an on-disc experiment holds on the model, at rest."""
+    from sim_backend.model import continuous_model
+    return continuous_model(config.plant).dc_gain_n_per_v() * exp.amplitude_v
 
 
 def check_experiment(exp: Experiment, config) -> None:
@@ -287,11 +342,10 @@ def check_experiment(exp: Experiment, config) -> None:
     if not exp.off_disc:
         # the pad on the disc from rest: the static force of the largest level must stay well
         # inside the load cell's and the safety layer's force limit
-        from sim_backend.model import continuous_model
         if config.plant.air_gap_enabled:
             raise ConfigError(f"profile {exp.name} runs with the pad on the disc from rest, but the configured "
                               "model has the 0.5 mm gap (plant.air_gap_enabled: true)")
-        f_max = continuous_model(config.plant).dc_gain_n_per_v() * exp.amplitude_v
+        f_max = _static_force_n(exp, config)
         if f_max > 0.8 * config.safety.max_force_n:
             raise ConfigError(f"profile {exp.name}: {exp.amplitude_v:g} V holds {f_max:.0f} N on the model, beyond "
                               f"80 % of safety.max_force_n {config.safety.max_force_n:g} N: lower amplitude_v")
@@ -300,8 +354,13 @@ def check_experiment(exp: Experiment, config) -> None:
         raise ConfigError(f"profile {exp.name} keeps the wedge off the disc (motor and screw only), but the "
                           "configured model has the pad on the disc at rest: set plant.air_gap_enabled: true")
     lo, hi = predicted_angle_range_rad(exp, config)
-    top = contact_motor_angle_rad(config.plant) - CONTACT_MARGIN_RAD
+    contact = contact_motor_angle_rad(config.plant)
+    top = contact - CONTACT_MARGIN_RAD
     if hi > top:
         raise ConfigError(f"profile {exp.name}: the model predicts the motor angle up to {hi:.1f} rad, beyond "
                           f"{top:.1f} rad (pad contact less {CONTACT_MARGIN_RAD:g} rad): the wedge would reach the "
                           "disc; lower amplitude_v or the step/clock/ramp time")
+    if hi + exp.angle_margin_rad > contact:  # the guard's bound (from rest) must end short of the disc
+        raise ConfigError(f"profile {exp.name}: angle_margin_rad {exp.angle_margin_rad:g} puts the guard's bound at "
+                          f"{hi + exp.angle_margin_rad:.1f} rad, past pad contact at {contact:.1f} rad (the model "
+                          f"predicts up to {hi:.1f} rad): at most {contact - hi:.1f}")

@@ -5,17 +5,19 @@ The rule: this is the one module that knows both kinds of programme. ``ewbd/prof
 and ``ewbd/experiments.py`` know nothing of each other's specs; whatever takes a
 ``--profile`` spec (`ewbd run`, `ewbd simulate`) parses it with ``parse_programme``. (The
 control protocol admits force specs only, ``step:`` and ``programme``: it parses them with
-``parse_profile``, so that no client can start an open-loop experiment.)
+``parse_profile``, so that no client can start an open-loop experiment.) It is also where a
+run asks what its programme planned beyond its setpoints (``planned_envelope``: an experiment's
+envelope, which the safety layer holds it to; nothing for a force profile).
 """
 from __future__ import annotations
 
 import math
 
 from ewbd.errors import ConfigError
-from ewbd.experiments import parse_experiment
+from ewbd.experiments import Experiment, PlannedEnvelope, parse_experiment
 from ewbd.profiles import Profile, parse_profile
 
-__all__ = ["MAX_RUN_S", "MAX_SIMULATE_TICKS", "checked_ticks", "n_ticks", "parse_programme"]
+__all__ = ["MAX_RUN_S", "MAX_SIMULATE_TICKS", "checked_ticks", "n_ticks", "parse_programme", "planned_envelope"]
 
 #: The longest run: a day (227 kB of MCAP per second at 1 kHz); longer belongs to `ewbd serve`,
 #: which rotates its log files.
@@ -30,6 +32,13 @@ def parse_programme(spec: str) -> Profile:
     if spec.startswith("ident-"):
         return parse_experiment(spec)
     return parse_profile(spec)
+
+
+def planned_envelope(programme: Profile | None, config) -> PlannedEnvelope | None:
+    """What an open-loop experiment plans on the configured rig (``Experiment.planned_envelope``),
+    None for a force profile or none: closed loop, the controller holds the setpoint, the safety
+    layer's limits bound the rest."""
+    return programme.planned_envelope(config) if isinstance(programme, Experiment) else None
 
 
 def n_ticks(duration_s: float, rate_hz: float) -> int:

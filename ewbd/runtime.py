@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Self
+from typing import TYPE_CHECKING, Callable
 
 import yaml
 
@@ -25,13 +25,16 @@ from ewbd.controller import PID
 from ewbd.drivers import BACKENDS, MotorDriver
 from ewbd.errors import ConfigError
 from ewbd.events import level_name
+from ewbd.loop.arm_gate import ArmGate
 from ewbd.loop.clock import Clock, MonotonicClock, SimulatedClock
 from ewbd.loop.cycle import ControlCycle
 from ewbd.loop.realtime import GcGuard, apply_process_settings, apply_thread_settings
 from ewbd.loop.runner import WARNING, LoopReport, LoopRunner
 from ewbd.loop.scheduling import Scheduling
 from ewbd.loop.sink import LoggerStats, LogSink
+from ewbd.loop.stop_signals import EarlySignals, StopSignalHandlers
 from ewbd.profiles import Profile
+from ewbd.programmes import planned_envelope
 from ewbd.safety import Safety, check_timeouts_fit_rate
 
 if TYPE_CHECKING:
@@ -97,12 +100,14 @@ def make_runner(config: EwbdConfig, driver: MotorDriver, pid: PID, programme: Pr
     clock: Clock = SimulatedClock() if fast else MonotonicClock()
     # log_time = epoch at start + loop-clock time since start: never jumps
     epoch_offset_ns = time.time_ns() - int(clock.now() * 1e9)
-    return LoopRunner(cycle=ControlCycle(driver, pid, _zero), safety=Safety(config, on_bus=driver.on_bus),
+    safety = Safety(config, on_bus=driver.on_bus, experiment=planned_envelope(programme, config))  # held to its plan
+    return LoopRunner(cycle=ControlCycle(driver, pid, _zero), safety=safety,
                       clock=clock, rate_hz=config.loop.rate_hz, n_ticks=n_ticks, sink=sink,
                       epoch_offset_ns=epoch_offset_ns, auto_arm=auto_arm, with_plant=driver.plant_state() is not None,
                       stop=threading.Event(), status=queue.Queue(maxsize=1) if live else None,
                       status_interval_s=config.loop.status_interval_s, requests=requests,
-                      programme=programme, arm_after_ticks=config.loop.arm_after_ticks,
+                      programme=programme,
+                      arm_gate=ArmGate(config.loop.arm_gate, config.loop.rate_hz, config.loop.realtime),
                       scheduling=Scheduling(config) if config.scheduling.enabled else None)
 
 
@@ -128,36 +133,7 @@ def safe_close(driver: MotorDriver, sink: LogSink) -> LoggerStats:
 # ---------------------------------------------------------------------- signals
 
 
-class _StopSignalHandlers:
-    """SIGINT/SIGTERM, noted in ``received`` (in order), until ``restore`` puts the previous handlers back."""
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self) -> None:
-        self.received: list[str] = []
-        self._old: dict = {}
-
-    def install(self) -> Self:
-        for s in self.SIGNALS:
-            self._old[s] = signal.signal(s, self.handle)
-        return self
-
-    def handle(self, signum: int, _frame: object = None) -> None:
-        self.received.append(signal.Signals(signum).name)
-
-    def restore(self) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
-        self._old.clear()
-
-
-class EarlySignals(_StopSignalHandlers):
-    """SIGINT/SIGTERM before the loop's own handlers are in (backend opening, log starting):
-    remembered and honoured as soon as the loop runs (it then stops at once, in the safe
-    state, with a complete log), instead of killing the process half-way."""
-
-
-class _LoopSignals(_StopSignalHandlers):
+class _LoopSignals(StopSignalHandlers):
     """SIGINT/SIGTERM while the loop runs: the first names the stop; every one sets the stop
     flag and calls ``on_signal(signum)`` (e.g. systemd's STOPPING=1)."""
 

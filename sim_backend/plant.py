@@ -2,12 +2,14 @@
 
 Exact ZOH at the given step: exact for a voltage held over each period, and stable on
 the ~8 kHz screw mode at any step. The step itself runs on Python floats (a 5x5
-matrix-vector product unrolled), which is several times faster than numpy for so
-small a system and keeps the engine above 200x real time.
+matrix-vector product unrolled, its 30 coefficients local names of a closure), which is
+several times faster than numpy for so small a system and keeps the engine above 200x
+real time.
 """
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -26,13 +28,34 @@ class PlantState(NamedTuple):
     clamp_force_n: float
 
 
+def _stepper(ad: tuple[float, ...], bd: tuple[float, ...]) -> Callable[[list[float], float], list[float]]:
+    """x -> Ad x + Bd u for row-major ``ad`` (25) and ``bd`` (5): the coefficients bound once as the
+    closure's own names (no indexing per step), each row summed left to right as Ad x + Bd u is."""
+    (a00, a01, a02, a03, a04, a10, a11, a12, a13, a14, a20, a21, a22, a23, a24,
+     a30, a31, a32, a33, a34, a40, a41, a42, a43, a44) = ad
+    b0, b1, b2, b3, b4 = bd
+
+    def advance(x: list[float], u: float) -> list[float]:
+        x0, x1, x2, x3, x4 = x
+        return [a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + a04 * x4 + b0 * u,
+                a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + a14 * x4 + b1 * u,
+                a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + a24 * x4 + b2 * u,
+                a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + a34 * x4 + b3 * u,
+                a40 * x0 + a41 * x1 + a42 * x2 + a43 * x3 + a44 * x4 + b4 * u]
+    return advance
+
+
+_new_tuple = tuple.__new__
+
+
 class _Discrete:
-    __slots__ = ("ad", "bd")
+    __slots__ = ("ad", "bd", "advance")
 
     def __init__(self, params: PlantParams, dt_s: float, mu: float, in_contact: bool):
         ad, bd = zoh(continuous_model(params, mu=mu, in_contact=in_contact), dt_s)
         self.ad = tuple(float(v) for v in ad.ravel())
         self.bd = tuple(float(v) for v in bd.ravel())
+        self.advance = _stepper(self.ad, self.bd)
 
 
 class Plant:
@@ -52,6 +75,7 @@ class Plant:
         self.dt_s = float(dt_s)
         self._tan_alpha = math.tan(math.radians(params.alpha_deg))
         self._k_force = params.caliper_stiffness_n_per_m * self._tan_alpha
+        self._gap = params.air_gap_enabled  # read every step
         self._a3_a4 = params.lead_m * params.n_a / (2 * math.pi) * math.cos(params.beta_rad)
         self._cache: dict[tuple[float, bool], _Discrete] = {}
         self._mu_varies = params.mu_table is not None
@@ -83,24 +107,30 @@ class Plant:
             state = [x_w, 0.0, x_w / self._a3_a4, 0.0, 0.0]
         if len(state) != 5:
             raise ValueError("plant state has 5 entries: x_w, v_w, theta_m, omega_m, i_m")
-        self.x = [float(v) for v in state]
+        self.x = [float(v) for v in state]  # the plant's own: set through reset (the force follows it)
         self.theta_rest_rad = self.x[2] if self.params.air_gap_enabled else 0.0
         self.steps = 0
+        self._clamp_force_n = self._force_at(self.x[0])
 
     @property
     def time_s(self) -> float:
         return self.steps * self.dt_s
 
+    def _force_at(self, x_w_m: float) -> float:
+        """Clamping force at wedge position ``x_w_m``: none off the disc (with the air gap)."""
+        f = self._k_force * x_w_m
+        return max(f, 0.0) if self._gap else f
+
     @property
     def force_n(self) -> float:
-        f = self._k_force * self.x[0]
-        return max(f, 0.0) if self.params.air_gap_enabled else f
+        return self._clamp_force_n  # of the current state (reset and step keep it)
 
     @property
     def state(self) -> PlantState:
         """The true state; theta_m counted from rest."""
-        x = self.x
-        return PlantState(x[0], x[1], x[2] - self.theta_rest_rad, x[3], x[4], self.force_n)
+        x0, x1, x2, x3, x4 = self.x
+        # tuple.__new__ as PlantState._make does: the NamedTuple's own __new__ is a Python call
+        return _new_tuple(PlantState, (x0, x1, x2 - self.theta_rest_rad, x3, x4, self._clamp_force_n))
 
     def step(self, voltage_v: float) -> float:
         """Apply ``voltage_v`` for one period; return the clamping force at the end of it."""
@@ -111,20 +141,12 @@ class Plant:
                 self._contact = self._discrete(mu, True)
                 if self._free is not None:
                     self._free = self._discrete(mu, False)
-        x0, x1, x2, x3, x4 = self.x
-        d = self._contact if (self._free is None or x0 >= 0.0) else self._free
-        a = d.ad
-        b = d.bd
-        u = voltage_v
-        self.x = [
-            a[0] * x0 + a[1] * x1 + a[2] * x2 + a[3] * x3 + a[4] * x4 + b[0] * u,
-            a[5] * x0 + a[6] * x1 + a[7] * x2 + a[8] * x3 + a[9] * x4 + b[1] * u,
-            a[10] * x0 + a[11] * x1 + a[12] * x2 + a[13] * x3 + a[14] * x4 + b[2] * u,
-            a[15] * x0 + a[16] * x1 + a[17] * x2 + a[18] * x3 + a[19] * x4 + b[3] * u,
-            a[20] * x0 + a[21] * x1 + a[22] * x2 + a[23] * x3 + a[24] * x4 + b[4] * u,
-        ]
+        x = self.x
+        d = self._contact if (self._free is None or x[0] >= 0.0) else self._free
+        x = self.x = d.advance(x, voltage_v)
         self.steps += 1
-        return self.force_n
+        f = self._clamp_force_n = self._force_at(x[0])
+        return f
 
     def discrete_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """Ad, Bd of the contact model at the current mu (for tests and reports)."""

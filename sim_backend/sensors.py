@@ -13,6 +13,7 @@ from typing import NamedTuple
 from sim_backend.params import SensorParams
 
 _TWO_PI = 2.0 * math.pi
+_floor = math.floor  # read() runs every period: one name, not math's attribute
 
 
 class SensorReading(NamedTuple):
@@ -39,7 +40,7 @@ class Sensors:
 
     def read(self, theta_m_rad: float, i_m_a: float, clamp_force_n: float) -> tuple[float, int, float, float]:
         """(current_a, encoder_counts, encoder_angle_rad, force_n): the fields of SensorReading."""
-        counts = math.floor(theta_m_rad * self._counts_per_rad)
+        counts = _floor(theta_m_rad * self._counts_per_rad)
         force = self._f_gain * clamp_force_n + self._f_off
         current = self._i_gain * i_m_a + self._i_off
         if self._noisy:

@@ -1,5 +1,6 @@
-"""A model backend that takes a while to come up (for READY=1 ordering); run through
-``python -c "import tests.slow_backend; ..."``. It writes the time its open() returned."""
+"""Slow model backends, run through ``python -c "import tests.slow_backend; ..."``: one that takes a
+while to come up (for READY=1 ordering; it writes the time its open() returned), one whose every
+read is slower than a period (a loop that is never on time)."""
 import os
 import time
 
@@ -16,3 +17,15 @@ class SlowModelDriver(ModelDriver):
         super().open()
         with open(os.environ["EWBD_OPENED_FILE"], "w") as f:
             f.write(repr(time.time()))
+
+
+@register
+class SlowReadModelDriver(ModelDriver):
+    """A model backend whose every read takes EWBD_SLOW_READ_S (default 2 ms): at 1 kHz each tick
+    overruns, so the arming gate never opens (a run that never arms, whatever the machine)."""
+
+    name = "slowreadsim"
+
+    def read(self, now_s):
+        time.sleep(float(os.environ.get("EWBD_SLOW_READ_S", "0.002")))
+        return super().read(now_s)

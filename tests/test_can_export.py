@@ -41,7 +41,7 @@ def bus_run(vcan_env, tmp_path_factory):  # noqa: F811
         cd {shlex.quote(str(d))}
         candump -L vcan0 > bus.log 2> cd.err & CD=$!
         {PY} -m ewbd firmware-sim --channel vcan0 --rate {RATE} --set can.command_timeout_s=0.25 2> fw.err & FW=$!
-        {PY} -m ewbd run --backend vcan --rate {RATE} --set loop.arm_after_ticks=0 --profile step:3000@0.3 \\
+        {PY} -m ewbd run --backend vcan --rate {RATE} --set loop.arm_gate.window_s=0 --profile step:3000@0.3 \\
             --duration 1.5 --log run.mcap --json --set can.telemetry_timeout_s={TLM_TIMEOUT_S} \\
             --set can.heartbeat_wait_s=20 --set can.heartbeat_timeout_s={TLM_TIMEOUT_S * 2:g} > summary.json 2> daemon.err
         echo daemon=$?

@@ -130,3 +130,29 @@ def test_simulate_refuses_a_profile_too_long_for_memory():
     config, _ = load_config()
     with pytest.raises(ConfigError, match=r"profile step:5000@1e\+09"):
         simulate(config, step(5000.0, 1e9))
+
+
+@pytest.mark.parametrize("where", ["set", "file"])
+def test_the_retired_arm_after_ticks_is_refused_naming_the_new_keys(tmp_path, where):
+    """loop.arm_after_ticks became the arming gate (issue 19): a config that still sets it gets one
+    line naming the keys that replaced it (exit 2, as every ConfigError)."""
+    if where == "set":
+        msg = _refused(["loop.arm_after_ticks=100"])
+    else:
+        cfg = tmp_path / "old.yaml"
+        cfg.write_text("loop:\n  arm_after_ticks: 100\n")
+        msg = _refused(path=cfg)
+    assert msg.startswith("config key 'loop.arm_after_ticks': no longer a setting"), msg
+    for key in ("loop.arm_gate.window_s", "loop.arm_gate.max_overrun_share", "loop.arm_gate.max_gap_periods"):
+        assert key in msg, msg
+    assert ConfigError.exit_code == 2
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ("loop.arm_gate.window_s=-1", "loop.arm_gate.window_s"),
+    ("loop.arm_gate.max_overrun_share=1.5", "loop.arm_gate.max_overrun_share"),
+    ("loop.arm_gate.max_gap_periods=0", "loop.arm_gate.max_gap_periods"),
+    ("service.arm_wait_s=2.0", "arm_wait_s 2 s must be below request_timeout_s 2 s"),
+])
+def test_the_arming_gate_and_the_arm_wait_are_bounded(override, fragment):
+    assert fragment in _refused([override])

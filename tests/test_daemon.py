@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,6 +29,7 @@ from ewbd.safety import Safety
 from tests.test_mcaplog import TOPIC_FIELDS  # the stable topics and fields, one list
 
 EWBD = [sys.executable, "-m", "ewbd"]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 # ---------------------------------------------------------------- loop timing, injected clock
@@ -232,6 +235,41 @@ def test_signal_during_real_time_run_leaves_a_complete_file(tmp_path, sig):
     if summary["loop"]["final_state"] == "armed":  # (arming waits for an on-time loop: late on a busy host)
         assert ctl["output_enabled"][-2]  # the tick before it was still driving the motor
         assert any(e.name == "state" and f"stopped by {sig.name}" in e.message for e in data.events)
+
+
+# ---------------------------------------------------------------- how a run ends (issue 19)
+@pytest.mark.parametrize("args, ended, status", [
+    (["--fast", "--profile", "step:1000@0.1"], "programme end", 0),
+    (["--fast", "--profile", "step:1000@0.1", "--duration", "0.5"], "duration", 0),
+    (["--fast", "--duration", "0.3", "--set", "loop.auto_arm=false"], "disarmed: loop.auto_arm is off", 0),
+    (["--fast", "--profile", "step:5000", "--set", "safety.max_force_n=3000"], "fault: limit: force ", 1),
+])
+def test_every_run_says_how_it_ended_with_its_exit_status(args, ended, status):
+    p = _run(args + ["--log", "none", "--json"])
+    assert p.returncode == status, p.stderr
+    lp = json.loads(p.stdout)["loop"]
+    assert lp["ended"].startswith(ended), lp["ended"]
+    assert lp["never_armed"] is None
+    text = _run(args + ["--log", "none"])
+    assert f"  ended: {ended}" in text.stdout, text.stdout
+
+
+def test_a_run_that_never_arms_exits_4_and_says_why_and_what_to_change():
+    """Every read slower than the period: every tick overruns, the arming gate never opens, the
+    programme never runs -- not a success (it was 0 before issue 19)."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), EWBD_SLOW_READ_S="0.002")
+    code = "import tests.slow_backend, sys; from ewbd.cli import main; sys.exit(main(sys.argv[1:]))"
+    p = subprocess.run([sys.executable, "-c", code, "run", "--backend", "slowreadsim", "--duration", "0.5",
+                        "--log", "none", "--json"], capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
+    assert p.returncode == 4, p.stderr
+    lp = json.loads(p.stdout)["loop"]
+    assert lp["ended"] == f"never armed: {lp['never_armed']}" and lp["final_state"] == "disarmed"
+    for text in ("the loop is not on time: over its last", "% of its ticks overran",
+                 "loop.arm_gate.max_overrun_share", "the longest gap between two ticks was",
+                 "loop.realtime.sched_fifo_priority", "loop.realtime.cpu_affinity", "a lower loop.rate_hz (now 1000 Hz)"):
+        assert text in lp["never_armed"], (text, lp["never_armed"])
+    [line] = [ln for ln in p.stderr.splitlines() if ln.startswith("ewbd: error:")]
+    assert line == f"ewbd: error: run {lp['ended']}"
 
 
 @pytest.mark.parametrize("args, fragment", [

@@ -154,6 +154,50 @@ def test_fault_reaches_safe_state_latches_and_needs_reset(name, hook, threshold_
         rig.close()
 
 
+def _reading_offset(field, offset):
+    """From the injection on, the driver's reading of ``field`` is off by ``offset``."""
+    def inject(rig):
+        real = rig.driver.read
+
+        def read(now_s):
+            s = real(now_s)
+            if s is not None:
+                setattr(s, field, getattr(s, field) + offset)
+            return s
+        rig.driver.read = read
+    return inject
+
+
+# an open-loop experiment off its plan: the pad on the disc (the load cell reads 400 N), the wedge
+# beyond its predicted travel (the encoder 25 rad further); the cause names the experiment and the value
+EXPERIMENT_FAULTS = [("force beyond the planned 0 N + margin", _reading_offset("force_n", 400.0), "force 400 N beyond"),
+                     ("angle beyond the planned travel + margin", _reading_offset("encoder_angle_rad", 25.0),
+                      "rad from its start, outside its planned")]
+
+
+@pytest.mark.parametrize("name, inject, says", EXPERIMENT_FAULTS, ids=[f[0] for f in EXPERIMENT_FAULTS])
+def test_experiment_off_its_plan_reaches_safe_state_latches_and_needs_reset(name, inject, says):
+    from tests.test_experiment_guard import experiment_rig
+    rig, exp = experiment_rig("ident-prbs")
+    rig.on_tick_hooks.append(_from(K_INJ, inject))
+    rep = rig.run(N_TICKS)
+    try:
+        assert rig.runner.safety.fault_kind == "experiment" and rep.fault_counts == {"experiment": 1}, rep.fault_cause
+        assert rep.fault_cause.startswith(f"experiment {exp.name}: ") and says in rep.fault_cause, rep.fault_cause
+        events = rig.fault_events()
+        assert len(events) == 1 and events[0][3] == f"experiment: {rep.fault_cause}"
+        k_fault = round(events[0][0] / DT)
+        assert K_INJ <= k_fault <= K_INJ + 2, k_fault  # at once: the reading of the injection's tick
+        k_safe = rig.safe_state_tick(K_INJ)
+        assert k_safe is not None and k_safe <= K_INJ + 2, k_safe
+        assert all(f.signals["Cmd_OutputEnable"] == 0 and f.signals["Cmd_Voltage"] == 0
+                   for f in rig.commands_after(k_safe))
+        assert rig.runner.arm(rig.clock.now()) is not None and rig.runner.safety.state is LoopState.FAULT
+        assert rig.runner.reset_fault(rig.clock.now()) and rig.runner.safety.state is LoopState.DISARMED
+    finally:
+        rig.close()
+
+
 def test_stuck_encoder_is_caught_by_plausibility():
     _stuck_encoder.counts.clear()
     rig = FaultRig()

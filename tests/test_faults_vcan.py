@@ -20,7 +20,8 @@ injects:
 
 and stops the daemon with SIGTERM ``POST_S`` after the injection (its summary then says
 ``stopped_by: SIGTERM``; a fault still makes the exit status 1).
-* ``interface_down``    ``ip link set vcan0 down``, 0.5 s later up again -> bus (or backend)
+* ``interface_down``    ``ip link set vcan0 down``, up again after twice the firmware's command
+                        watchdog (0.5 s at the nominal 0.25 s) -> bus (or backend)
 
 For every fault: the daemon exits 1 with the expected kind counted once in the summary
 and a level-4 "fault" event both in the summary and in the MCAP's /ewb/events within
@@ -91,6 +92,7 @@ def _plan(vcan_env) -> Plan:  # noqa: F811
     return Plan(e2e_timing(vcan_env), round(s(DURATION_S), 1), round(s(INJECT_AFTER_ARMED_S), 2),
                 round(s(POST_S), 2), s(MAX_DETECT_S), s(ARM_WAIT_S))
 
+
 PROTO = get_protocol()
 CMD_ID = PROTO.frame_id("PC_DriverCmd")
 TLM_ID = PROTO.frame_id("DRV_Telemetry")
@@ -126,7 +128,7 @@ SCENARIOS = {
     "interface_down": (textwrap.dedent("""\
         ip link set vcan0 down
         date +%s.%N > down.txt
-        sleep 0.5
+        sleep {down_s}
         ip link set vcan0 up
         date +%s.%N > up.txt
         candump -L vcan0 > bus2.log 2> candump2.err & CD2=$!"""), ("bus", "backend")),
@@ -199,8 +201,9 @@ def _is_safe(frame) -> bool:
 
 def _run_scenario(vcan_env, tmp_path, name):  # noqa: F811
     inject, kinds = SCENARIOS[name]
-    inject = inject.replace("{bad}", _bad_crc_frame())
     plan = _plan(vcan_env)
+    # down for twice the firmware's command watchdog (0.5 s at the nominal 0.25 s): it must latch
+    inject = inject.replace("{bad}", _bad_crc_frame()).replace("{down_s}", f"{2 * plan.timing.command_timeout_s:g}")
     cp = vcan_env.run_script(_script(tmp_path, inject, plan), timeout_s=vcan_env.scaled(120), cwd=ROOT,
                              env={**os.environ, "PYTHONPATH": str(ROOT)})
     files = {n: (tmp_path / n).read_text() if (tmp_path / n).exists() else ""
@@ -386,7 +389,8 @@ def test_flood_of_unknown_ids_no_fault(vcan_env, tmp_path):  # noqa: F811
     ran_before = int(np.count_nonzero((ctl_t >= inj - before_s) & (ctl_t < inj)))
     print(f"\n[faults-vcan/{vcan_env.kind}] {name}: {len(flood)} frames of 0x{FLOOD_ID:X} in {end - inj:.2f} s "
           f"({rate:.0f} frames/s, on the bus as candump saw it); loop at {plan.rate:g} Hz ran {ran_during} ticks "
-          f"through it ({ran_during / max(1e-9, end - inj):.0f}/s; {ran_before / before_s:.0f}/s before); daemon {times['daemon_rc']}, "
+          f"through it ({ran_during / max(1e-9, end - inj):.0f}/s; {ran_before / before_s:.0f}/s before); "
+          f"daemon {times['daemon_rc']}, "
           f"final state {loop['final_state']}, faults {summary['faults']}, overruns {loop['overruns']}, "
           f"skipped {loop['skipped_periods']}/{loop['ticks']}"
           + (f"\n  driver counters: { {k: v for k, v in drv.items() if v} }" if drv else ""))

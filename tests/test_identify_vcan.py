@@ -117,7 +117,8 @@ def _record_over_vcan(vcan_env, d: Path, timing: GuestTiming) -> tuple[bool, str
     assert cp.returncode == 0, cp.stderr
     ok = "daemon=0 firmware=0" in cp.stdout
     late = _late_fraction(d / "vcan.mcap", timing.rate_hz) if (d / "vcan.mcap").exists() else 1.0
-    note = f"{vcan_env.last_run_s:.1f} s at {timing.rate_hz:g} Hz; {cp.stdout.strip()}; late driver steps {100 * late:.1f} %"
+    note = (f"{vcan_env.last_run_s:.1f} s at {timing.rate_hz:g} Hz (speed factor {vcan_env.speed.factor:.2f}); "
+            f"{cp.stdout.strip()}; late driver steps {100 * late:.1f} %")
     if not ok:
         note += f"; {err['daemon.err'].strip().splitlines()[-1:]}"
     return ok and late <= MAX_LATE_FRACTION, note
@@ -125,12 +126,16 @@ def _record_over_vcan(vcan_env, d: Path, timing: GuestTiming) -> tuple[bool, str
 
 def test_identify_over_vcan_agrees_with_the_model_backend(vcan_env, tmp_path):  # noqa: F811
     # a recording the guest's scheduler disturbed beyond what a driver board ever does (a fault of
-    # the guest's timing, or too many late firmware steps) is recorded again, at most ATTEMPTS times
+    # the guest's timing, or too many late firmware steps) is recorded again, at most ATTEMPTS times;
+    # that includes the experiment guard's stop (safety.py): late firmware steps hold a level long
+    # enough to drift the open-loop experiment out of its planned angles, which is what it is for
     notes = []
-    timing = _timing(vcan_env)
     for attempt in range(ATTEMPTS):
         d = tmp_path / f"attempt{attempt}"
         d.mkdir()
+        if attempt:  # the host's load changes over a session: the next attempt at the guest's speed (remeasure)
+            vcan_env.remeasure()
+        timing = _timing(vcan_env)
         ok, note = _record_over_vcan(vcan_env, d, timing)
         notes.append(note)
         print(f"\n[identify/{vcan_env.kind}] attempt {attempt + 1}: {note}")
@@ -139,8 +144,10 @@ def test_identify_over_vcan_agrees_with_the_model_backend(vcan_env, tmp_path):  
     assert ok, notes
     tmp_path = d
     # the same experiment on the model backend, in-process, at the same rate
+    # ... with the recording's safety settings too: at some rates (60 and 70 Hz measured) the programme's
+    # own plan swings past the default travel away from the disc (-20.11 rad at 60 Hz)
     sim = subprocess.run([PY, "-m", "ewbd", "run", "--fast", "--rate", f"{timing.rate_hz:g}", "--profile", PROFILE,
-                          "--set", f"can.command_timeout_s={timing.command_timeout_s}",
+                          "--set", f"can.command_timeout_s={timing.command_timeout_s}", *shlex.split(DAEMON_EXTRA),
                           "--log", str(tmp_path / "sim.mcap"), *sum((["--set", s] for s in CHANGED), [])],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert sim.returncode == 0, sim.stderr

@@ -11,6 +11,7 @@ could not hand it and counted (ewbd/mcaplog/live_forward.py: a full buffer drops
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -40,9 +41,17 @@ def _unpublished(logged: int, published: int, dropped: int) -> int:
     return unpublished
 
 
+#: The daemon (its log writer and live-view processes) and the clients at nice -10 where we may (root):
+#: with the host loaded (other suites and stress-ng beside) a reading client once got 44 of 3,000 ticks
+#: fewer than the live view published -- foxglove-sdk drops the oldest messages of a client that falls
+#: more than its backlog behind (CLIENT_BACKLOG_MESSAGES: 0.5 s of these two topics), by design and
+#: uncounted. The loop thread itself runs SCHED_FIFO here, as on the rig.
+NICE = ["nice", "-n", "-10"] if os.geteuid() == 0 else []
+
+
 def _start_run(log: Path, duration_s: float, *extra: str) -> tuple[subprocess.Popen, str]:
     """`ewbd run --live --live-port 0` in real time; the URL it prints once the server listens."""
-    proc = subprocess.Popen([sys.executable, "-m", "ewbd", "run", "--duration", str(duration_s), "--profile",
+    proc = subprocess.Popen([*NICE, sys.executable, "-m", "ewbd", "run", "--duration", str(duration_s), "--profile",
                              "step:3000@0.5", "--log", str(log), "--json", "--live", "--live-port", "0", *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 30
@@ -57,7 +66,7 @@ def _start_run(log: Path, duration_s: float, *extra: str) -> tuple[subprocess.Po
 
 
 def _client(node: str, url: str, seconds: float, *topics: str, stall: bool = False) -> subprocess.Popen:
-    return subprocess.Popen([node, str(JS / "live_client.mjs"), *(["--stall"] if stall else []), url, str(seconds),
+    return subprocess.Popen([*NICE, node, str(JS / "live_client.mjs"), *(["--stall"] if stall else []), url, str(seconds),
                              *topics], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -149,7 +158,7 @@ def test_serve_live_view_survives_rotation(tmp_path):
     node = _node()
     # the arming gate open (tests/harness/speed.py's one place for it): the test arms over the socket at
     # once and judges the live view, not the loop's punctuality
-    loop = {**nested(arm_gate_settings(None, RATE))["loop"], "realtime": {"sched_fifo_priority": 80}}
+    loop = {**nested(arm_gate_settings(None))["loop"], "realtime": {"sched_fifo_priority": 80}}
     proc, listener, sock = _start(tmp_path, "  live_view: true\n  live_port: 0\n" + yaml.safe_dump({"loop": loop}))
     try:
         url = call(sock, cmd="status")["live_view"]

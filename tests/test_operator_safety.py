@@ -26,6 +26,7 @@ from ewbd.config import load_config
 from ewbd.controller import PID
 from ewbd.runtime import EventPrinter
 from ewbd.drivers.model import ModelDriver
+from ewbd.loop.arm_gate import ArmGate
 from ewbd.loop.clock import SimulatedClock
 from ewbd.loop.cycle import ControlCycle
 from ewbd.loop.runner import LoopRunner, NullSink
@@ -34,6 +35,7 @@ from ewbd.mcaplog.records import FIELD_INDEX, LOOP_STATE_CODES
 from ewbd.profiles import step
 from ewbd.safety import LoopState, Safety
 from tests.faultrig import FaultRig
+from tests.harness.speed import arm_gate_settings
 from tests.test_daemon import _LateClock
 from tests.test_serve import NotifyListener, _start, _stop, arm, call
 
@@ -60,7 +62,7 @@ def _wait(sock, pred, within_s: float = 10.0) -> dict:
 
 # ------------------------------------------------------------------ the service
 def test_arming_never_moves_the_brake(tmp_path):
-    proc, listener, sock = _start(tmp_path)
+    proc, listener, sock = _start(tmp_path, open_gate=True)
     try:
         # a setpoint or a run sent while disarmed is refused, with the reason
         for req in ({"cmd": "setpoint", "value": 3000.0}, {"cmd": "run", "profile": "step:5000@0.2"}):
@@ -94,7 +96,7 @@ def test_arming_never_moves_the_brake(tmp_path):
 
 
 def test_a_second_arm_changes_nothing(tmp_path):
-    proc, listener, sock = _start(tmp_path)
+    proc, listener, sock = _start(tmp_path, open_gate=True)
     try:
         assert arm(sock)["ok"]
         assert call(sock, cmd="setpoint", value=3000.0)["ok"]
@@ -129,7 +131,7 @@ def test_estop_and_disarm_are_never_refused(tmp_path):
     is still taken: it is applied at the next tick, latched until reset; disarm likewise.
     (Each client has at most one request in the queue, so filling its 64 places takes more
     than the default 64 clients.)"""
-    proc, listener, sock = _start(tmp_path, extra_cfg="  max_clients: 100\n")
+    proc, listener, sock = _start(tmp_path, extra_cfg="  max_clients: 100\n", open_gate=True)
     try:
         assert arm(sock)["ok"]
         assert call(sock, cmd="setpoint", value=1500.0)["ok"]
@@ -173,7 +175,7 @@ def test_estop_and_disarm_are_never_refused(tmp_path):
 
 
 def test_config_metadata_after_a_set_and_a_rotation_is_the_effective_one(tmp_path):
-    proc, listener, sock = _start(tmp_path)
+    proc, listener, sock = _start(tmp_path, open_gate=True)
     try:
         kp = 2.9123456789012345e-4
         assert call(sock, cmd="set", key="controller.kp", value=kp)["ok"]
@@ -228,7 +230,10 @@ def test_run_speaks_the_notify_protocol(tmp_path):
     listener.start()
     env = dict(os.environ, NOTIFY_SOCKET=str(tmp_path / "notify.sock"), WATCHDOG_USEC="600000")
     try:
-        p = _run(["--duration", "2", "--profile", "step:1000", "--log", "none"], env=env)
+        # the notify protocol is the point, not arming: on a loaded host the gate may stay closed for the
+        # whole run (exit 4, never armed), so it is off here
+        gate_off = [a for k, v in arm_gate_settings(None).items() for a in ("--set", f"{k}={v}")]
+        p = _run(["--duration", "2", "--profile", "step:1000", "--log", "none", *gate_off], env=env)
     finally:
         time.sleep(0.2)
         listener.done.set()
@@ -265,7 +270,7 @@ def _runner(config, clock, n, sink=None, auto_arm=True, prof=None):
     return LoopRunner(cycle=ControlCycle(driver, pid, prof.value), safety=Safety(config, on_bus=False),
                       clock=clock, rate_hz=config.loop.rate_hz, n_ticks=n, sink=sink or NullSink(), epoch_offset_ns=0,
                       auto_arm=auto_arm, with_plant=True, stop=threading.Event(), programme=prof,
-                      arm_after_ticks=config.loop.arm_after_ticks)
+                      arm_gate=ArmGate(config.loop.arm_gate, config.loop.rate_hz, config.loop.realtime))
 
 
 class _Capture(NullSink):
@@ -277,7 +282,8 @@ class _Capture(NullSink):
 
 
 def test_auto_arm_waits_for_an_on_time_loop_and_the_programme_starts_then():
-    config, _ = load_config(overrides=["loop.arm_after_ticks=20"])
+    # a window of 50 ticks: at 1 % any overrun in it closes the gate (tests/test_arm_gate.py: the rule)
+    config, _ = load_config(overrides=["loop.arm_gate.window_s=0.05"])
     # wake-ups 3 and 30 overrun (each late by 2.5 periods)
     clock = _WallClock({3: 0.0025, 30: 0.0025})
     sink = _Capture()
@@ -287,9 +293,9 @@ def test_auto_arm_waits_for_an_on_time_loop_and_the_programme_starts_then():
     f = FIELD_INDEX
     armed = rows[:, f["loop_state"]] == LOOP_STATE_CODES["armed"]
     k_arm = int(rows[np.argmax(armed), f["tick"]])
-    # tick 3 overran (skipping 2 periods): the count restarts at tick 6; tick 30 overran again
-    # (before 20 on-time ticks had passed? no: 6..25 are 20 on-time ticks) -> armed at tick 26
-    assert k_arm == 26, k_arm
+    # tick 3 overran (skipping 2 periods), so wake-up 30 is tick 32, which overran again: the 50-tick
+    # window is free of overruns from tick 83 on -> armed at tick 83
+    assert k_arm == 83, k_arm
     assert (rows[~armed, f["setpoint_n"]] == 0).all() and (rows[~armed, f["voltage_cmd_v"]] == 0).all()
     # the programme (a step at 0 s) starts at arming; the run lasts its ticks from there
     assert rows[armed, f["setpoint_n"]][0] == 1000.0
@@ -298,12 +304,13 @@ def test_auto_arm_waits_for_an_on_time_loop_and_the_programme_starts_then():
 
 
 def test_arm_is_refused_until_the_loop_is_on_time():
-    config, _ = load_config(overrides=["loop.arm_after_ticks=100"])
+    config, _ = load_config(overrides=["loop.arm_gate.window_s=0.1"])
     clock = _WallClock({})
     runner = _runner(config, clock, 50, auto_arm=False)
     runner.run()
     why = runner.arm(clock.now())
-    assert why is not None and "not on time" in why and "50 of 100" in why and "loop.arm_after_ticks" in why
+    assert why is not None and "not on time" in why and "run 50 ticks" in why and "at least 100" in why \
+        and "loop.arm_gate.window_s" in why, why
     assert runner.safety.state is LoopState.DISARMED
     runner.n_ticks = 150
     runner.run()
@@ -350,6 +357,18 @@ def test_the_exit_record_is_the_safe_state_command():
     assert any(e[2] == "state" and "end of the run" in e[3] for e in runner.report.events)
 
 
+def test_the_exit_record_counts_the_runs_own_overruns():
+    """The exit record carries the run's overruns like every tick record (it logged the previous
+    run's report, so 0 in a first run, before issue 19)."""
+    config, _ = load_config(overrides=["loop.arm_gate.window_s=0"])
+    sink = _Capture()
+    runner = _runner(config, _WallClock({5: 0.0025, 40: 0.0015}), 100, sink)
+    rep = runner.run()
+    f = FIELD_INDEX
+    assert rep.overruns == 2
+    assert sink.rows[-2][f["overruns"]] == 2 and sink.rows[-1][f["overruns"]] == 2
+
+
 def test_overrun_lines_are_summarized_once_per_second():
     q = __import__("queue").Queue()
     out = io.StringIO()
@@ -376,7 +395,10 @@ def test_a_stop_while_the_backend_opens_still_ends_cleanly(tmp_path):
     """SIGTERM before the loop's handlers are in: remembered, the loop stops at once, the log
     is complete (no traceback, no half-written file)."""
     log = tmp_path / "early.mcap"
-    code = "import tests.slow_backend, sys; from ewbd.cli import main; sys.exit(main(sys.argv[1:]))"
+    # as the console script's entry does (ewbd.cli.entry): the stop signals first, then every import
+    # (here the test's backend too: at load 9 its imports alone took 1.4-2.6 s)
+    code = ("import sys; from ewbd.loop.stop_signals import EarlySignals; early = EarlySignals().install(); "
+            "import tests.slow_backend; from ewbd.cli import main; sys.exit(main(sys.argv[1:], early=early))")
     env = dict(os.environ, EWBD_OPENED_FILE=str(tmp_path / "opened"), EWBD_SLOW_OPEN_S="2.0", PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-c", code, "run", "--backend", "slowsim", "--duration", "30",
                              "--log", str(log), "--json"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
@@ -391,3 +413,49 @@ def test_a_stop_while_the_backend_opens_still_ends_cleanly(tmp_path):
     data = read_log(log)
     assert not data.truncated
     assert "Traceback" not in err
+
+
+def _catches(pid: int, signum: int) -> bool:
+    """Whether process ``pid`` has a handler for ``signum`` (SigCgt in /proc/PID/status)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    mask = next(int(line.split()[1], 16) for line in status.splitlines() if line.startswith("SigCgt:"))
+    return bool(mask >> (signum - 1) & 1)
+
+
+def _maps_a_heavy_library(pid: int) -> bool:
+    """Whether numpy's or pydantic's compiled libraries are mapped into process ``pid`` yet."""
+    try:
+        maps = Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+    return "/numpy" in maps or "/pydantic_core" in maps
+
+
+def test_a_stop_as_soon_as_the_entry_listens_ends_cleanly(tmp_path):
+    """The entry installs its stop handlers before the heavy imports (numpy, pydantic, can): no
+    heavy library is loaded before SIGTERM is caught, and SIGTERM at the first moment it is ends
+    the run cleanly: exit 0, the stop in the summary, a complete log."""
+    import signal
+    log = tmp_path / "first.mcap"
+    proc = subprocess.Popen(EWBD + ["run", "--duration", "30", "--log", str(log), "--json"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    heavy_before_handler = False
+    while proc.poll() is None and time.monotonic() < deadline:
+        heavy = _maps_a_heavy_library(proc.pid)  # first: a library mapped now and no handler after it is a miss
+        if _catches(proc.pid, signal.SIGTERM):
+            break
+        heavy_before_handler |= heavy
+        time.sleep(0.0005)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["loop"]["stopped_by"] == "SIGTERM" and summary["loop"]["ended"] == "signal SIGTERM", summary["loop"]
+    assert summary["loop"]["ticks"] <= 2, summary["loop"]
+    assert not read_log(log).truncated
+    assert "Traceback" not in err
+    assert not heavy_before_handler, "numpy or pydantic was loaded before SIGTERM was caught"

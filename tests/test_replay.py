@@ -112,7 +112,7 @@ def test_serve_rotated_files_with_run_time_changes(tmp_path):
     bumplessly while armed), a stalled tick (overrun, skipped periods), `log rotate` mid-run: each file
     alone replays to 0.0."""
     from tests.test_serve import _start, _stop, arm, call
-    proc, listener, sock = _start(tmp_path, "loop:\n  rate_hz: 500\n  arm_after_ticks: 0\n")
+    proc, listener, sock = _start(tmp_path, "loop:\n  rate_hz: 500\n  arm_gate:\n    window_s: 0\n")
     try:
         assert arm(sock)["ok"]
         assert call(sock, cmd="setpoint", value=3000.0)["ok"]

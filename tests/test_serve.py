@@ -16,6 +16,7 @@ from pathlib import Path
 from ewbd.service.ewbctl import main as ewbctl_main
 from ewbd.service.ewbctl import ControlClient, request
 from ewbd.mcaplog.reader import read_log
+from tests.harness.speed import arm_gate_settings
 from tests.test_service_notify import _fields
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,7 +44,10 @@ class NotifyListener(threading.Thread):
         return [t for t, f in self.messages if key in f and (value is None or f[key] == value)]
 
 
-def _start(tmp_path, extra_cfg="", backend="sim", watchdog_usec=1_000_000, env_extra=None):
+def _start(tmp_path, extra_cfg="", backend="sim", watchdog_usec=1_000_000, env_extra=None, open_gate=False):
+    """`ewbd serve` on ``backend``, once READY. ``open_gate``: the arming gate off (arm at once), for
+    a test that judges what arming does, not whether the host is punctual: on a loaded host the
+    1 kHz loop may overrun more than the gate's 1 % for many seconds."""
     cfg = tmp_path / "ewbd.yaml"
     cfg.write_text(f"logging:\n  directory: {tmp_path / 'logs'}\nservice:\n  socket: {tmp_path / 'ctl.sock'}\n"
                    f"  backend: {backend}\n" + extra_cfg)
@@ -53,7 +57,8 @@ def _start(tmp_path, extra_cfg="", backend="sim", watchdog_usec=1_000_000, env_e
                EWBD_OPENED_FILE=str(tmp_path / "opened"), PYTHONPATH=str(ROOT))
     env.update(env_extra or {})
     code = "import tests.slow_backend, tests.stall_hook, sys; from ewbd.cli import main; sys.exit(main(sys.argv[1:]))"
-    proc = subprocess.Popen([sys.executable, "-c", code, "serve", "--config", str(cfg)], env=env, cwd=ROOT,
+    sets = [a for k, v in arm_gate_settings(None).items() for a in ("--set", f"{k}={v}")] if open_gate else []
+    proc = subprocess.Popen([sys.executable, "-c", code, "serve", "--config", str(cfg), *sets], env=env, cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sock = str(tmp_path / "ctl.sock")
     deadline = time.monotonic() + 30
@@ -77,7 +82,8 @@ def call(sock, **req):
 
 
 def arm(sock, within_s=10.0):
-    """Arm, retrying while the loop is not on time yet (loop.arm_after_ticks); the last reply."""
+    """Arm, retrying while the loop is not on time yet (the arming gate, loop.arm_gate: each try
+    already waits for it up to service.arm_wait_s); the last reply."""
     deadline = time.monotonic() + within_s
     while True:
         rep = call(sock, cmd="arm")
@@ -118,7 +124,7 @@ def test_ready_only_after_the_driver_is_up_then_watchdog_and_stopping(tmp_path):
 
 
 def test_every_command_and_bad_requests_change_nothing(tmp_path):
-    proc, listener, sock = _start(tmp_path, extra_cfg="safety:\n  max_force_n: 4000.0\n")
+    proc, listener, sock = _start(tmp_path, extra_cfg="safety:\n  max_force_n: 4000.0\n", open_gate=True)
     try:
         st = call(sock, cmd="status")
         assert st["ok"] and st["state"] == "disarmed"   # serve never arms by itself
@@ -260,7 +266,7 @@ def test_a_restart_says_why_the_previous_instance_ended(tmp_path):
     state.mkdir()
     (state / "last-exit").write_text("watchdog killed ABRT\n")
     proc, listener, sock = _start(tmp_path, extra_cfg="safety:\n  max_force_n: 2000.0\n",
-                                  env_extra={"STATE_DIRECTORY": str(state)})
+                                  env_extra={"STATE_DIRECTORY": str(state)}, open_gate=True)
     try:
         assert arm(sock)["ok"]
         assert call(sock, cmd="setpoint", value=3000.0)["ok"]  # beyond safety.max_force_n: a fault
@@ -275,6 +281,69 @@ def test_a_restart_says_why_the_previous_instance_ended(tmp_path):
     assert "restarted after: watchdog (killed ABRT)" in err
     assert any(e.name == "service" and e.message == "restarted after: watchdog (killed ABRT)"
                for e in read_log(log).events)
+
+
+def _timed(fn, *args, **kwargs):
+    t0 = time.monotonic()
+    out = fn(*args, **kwargs)
+    return out, time.monotonic() - t0
+
+
+def _stall(sock, seconds):
+    """The loop stalls for ``seconds`` at its next tick (tests/stall_hook.py): a gap that closes the
+    arming gate for a window (1 s) from the stalled tick."""
+    assert call(sock, cmd="test_stall", seconds=seconds)["ok"]
+    time.sleep(0.05)  # the arm that follows reaches the loop after the stall began
+
+
+def test_an_arm_waits_for_the_gate_then_arms_or_is_refused_with_the_figures(tmp_path, capsys):
+    """`ewbctl arm` while the arming gate is closed gets a deferred reply: armed when the gate opens
+    within service.arm_wait_s (1.5 s), refused with the measured figures and the remedies after it
+    (below service.request_timeout_s, 2 s); an E-stop meanwhile is never queued and refuses the arm."""
+    proc, listener, sock = _start(tmp_path, extra_cfg="loop:\n  rate_hz: 200.0\n")
+    try:
+        assert arm(sock)["ok"] and call(sock, cmd="disarm")["ok"]  # the gate is open once the loop has run
+        # a stall of 0.3 s: the gate stays closed for 1 s from it, ~0.7 s after the loop resumes
+        _stall(sock, 0.3)
+        rep, took_s = _timed(call, sock, cmd="arm")
+        assert rep == {"ok": True, "state": "armed", "setpoint_n": 0.0}, rep
+        assert 0.5 < took_s < 1.9, took_s  # it waited for the gate, within the bound
+        assert call(sock, cmd="disarm")["ok"]
+
+        # an E-stop while an arm waits: answered at once, and the arm is refused
+        _stall(sock, 0.3)
+        waiting: dict = {}
+        t = threading.Thread(target=lambda: waiting.update(rep=call(sock, cmd="arm")))
+        t.start()
+        time.sleep(0.5)
+        rep, took_s = _timed(call, sock, cmd="estop")
+        assert rep["ok"] and rep["state"] == "fault" and took_s < 0.5, (rep, took_s)
+        t.join(5)
+        assert waiting["rep"] == {"ok": False, "error": "cannot arm: an E-stop came while the arm waited for "
+                                                        "the arming gate"}, waiting
+        assert call(sock, cmd="reset")["ok"]
+
+        # a second stall 0.8 s into the wait: the gate stays closed 1 s from it, past the bound (1.5 s
+        # from the server taking the request)
+        _stall(sock, 0.3)
+        refused: dict = {}
+        t = threading.Thread(target=lambda: refused.update(out=_timed(ewbctl_main, ["--socket", sock, "arm"])))
+        t.start()
+        time.sleep(0.8)
+        _stall(sock, 0.3)
+        t.join(10)
+        status, took_s = refused["out"]
+        assert status == 1 and 1.4 < took_s < 1.95, (status, took_s)  # the loop's answer, not the server's timeout
+        err = capsys.readouterr().err
+        for text in ("ewbctl: arm: cannot arm: the loop is not on time: over its last 1 s",
+                     "% of its ticks overran", "at most 1 %: loop.arm_gate.max_overrun_share",
+                     "the longest gap between two ticks was", "(at most 5: loop.arm_gate.max_gap_periods)",
+                     "loop.realtime.sched_fifo_priority", "loop.realtime.cpu_affinity", "a lower loop.rate_hz (now 200 Hz)"):
+            assert text in err, (text, err)
+        assert call(sock, cmd="status")["state"] == "disarmed"
+    finally:
+        rc, err = _stop(proc, listener)
+    assert rc == 0, err
 
 
 def test_every_command_has_exactly_one_handler():

@@ -166,16 +166,21 @@ def test_open_waits_for_the_heartbeat(chan):
     fake = FakeFirmware(chan)
     drv = SocketCanDriver(config(), channel=chan, interface="virtual")
 
+    sent = []
+
     def later():
         time.sleep(0.15)
+        sent.append(time.monotonic())
         fake.status()
     th = threading.Thread(target=later)
-    th.start()
     t0 = time.monotonic()
+    th.start()
     drv.open()
     took = time.monotonic() - t0
     th.join()
-    assert 0.1 < took < 0.9
+    # it waited for the heartbeat and returned once it came (judged from when it was sent: a loaded
+    # host may start the sender late)
+    assert 0.1 < took and took - (sent[0] - t0) < 0.75, (took, sent[0] - t0)
     assert drv.firmware_version == P.version and drv.link.status_frames == 1
     assert drv.heartbeat_age_s(time.monotonic()) < 0.5
     drv.close()
@@ -297,15 +302,15 @@ def test_kernel_timestamp_moves_onto_the_loop_clock(chan):
         done()
     drv.read(time.monotonic())
     # a frame "received" 1.5 s ago (wall clock): its sample is 1.5 s old on the monotonic clock
-    fake.telemetry(force=10.0, timestamp=time.time() - 1.5)
-    now = time.monotonic()
+    now, wall = time.monotonic(), time.time()  # together: nothing between them a loaded host could stretch
+    fake.telemetry(force=10.0, timestamp=wall - 1.5)
     s = drv.read(now)
     assert s.time_s == pytest.approx(now - 1.5, abs=0.005)
     assert drv.sample_age_s(now) == pytest.approx(1.5, abs=0.005)
     assert drv.sample_age_s(now + 1.0) == pytest.approx(2.5, abs=0.005)
     # a frame waiting in the queue keeps its arrival time, not the read time
-    fake.telemetry(force=11.0, timestamp=time.time())
-    t_sent = time.monotonic()
+    t_sent, wall = time.monotonic(), time.time()
+    fake.telemetry(force=11.0, timestamp=wall)
     time.sleep(0.05)
     now = time.monotonic()
     s = drv.read(now)

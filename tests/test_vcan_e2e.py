@@ -47,7 +47,8 @@ DURATION_S = 3.0  # nominal: scaled by the guest's speed (a slower loop's integr
 NATIVE_TLM_TIMEOUT_S, GUEST_TLM_TIMEOUT_S = 0.05, 0.25
 CMD_TIMEOUT_S = 0.25
 #: unscaled, for a test that does not take the guest's timing (tests/test_can_export.py)
-TLM_TIMEOUT_S = NATIVE_TLM_TIMEOUT_S if __import__("os").environ.get("EWBD_VCAN_MODE") == "native" else GUEST_TLM_TIMEOUT_S
+TLM_TIMEOUT_S = (NATIVE_TLM_TIMEOUT_S if __import__("os").environ.get("EWBD_VCAN_MODE") == "native"
+                 else GUEST_TLM_TIMEOUT_S)
 
 
 def tlm_timeout_s(vcan_env: VcanEnvironment) -> float:
@@ -106,7 +107,8 @@ def test_daemon_and_firmware_sim_over_vcan(vcan_env, tmp_path):  # noqa: F811
     cp = vcan_env.run_script(script, timeout_s=vcan_env.scaled(90), cwd=ROOT, env={**__import__("os").environ,
                                                                    "PYTHONPATH": str(ROOT)})
     err = {n: (tmp_path / n).read_text() if (tmp_path / n).exists() else "" for n in ("fw.err", "daemon.err")}
-    print(f"\n[e2e/{vcan_env.kind}] {vcan_env.last_run_s:.1f} s at {rate:g} Hz for {duration:g} s; {cp.stdout.strip()}\n"
+    print(f"\n[e2e/{vcan_env.kind}] {vcan_env.last_run_s:.1f} s at {rate:g} Hz for {duration:g} s; "
+          f"{cp.stdout.strip()}\n"
           f"firmware: {err['fw.err'].strip()}\ndaemon: {err['daemon.err'].strip()}")
     assert cp.returncode == 0, cp.stderr
     assert "daemon=0 firmware=0" in cp.stdout, (cp.stdout, err)

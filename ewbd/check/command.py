@@ -90,7 +90,7 @@ def build_checks(config: EwbdConfig, *, backend: str, channel: str | None, secon
                              links or IpCommand())
     checks += [TickCostCheck(loop_probe, backend, rt, rate, seconds, figures,
                              needs=("can.driver",) if on_can else ("service.running",) if cls.on_bus else ()),
-               RateCheck(rt, rate, config.rate_range_hz[0], figures),
+               RateCheck(rt, rate, config.rate_range_hz[0], figures, config.loop.arm_gate.max_overrun_share),
                LogDirectoryCheck(Path(config.logging.directory)),
                LogSpaceCheck(Path(config.logging.directory), config.service.log_keep_gb, figures),
                ControlSocketCheck(socket_path, config.service.socket_group)]

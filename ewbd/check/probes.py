@@ -19,6 +19,7 @@ from typing import Protocol
 import numpy as np
 
 from ewbd.config import RealtimeParams
+from ewbd.errors import NeverArmed
 from ewbd.loop.clock import Deadlines, MonotonicClock
 from ewbd.loop.realtime import apply_process_settings, apply_thread_settings
 
@@ -200,7 +201,7 @@ class EwbdRun:
             # rest is for a slow machine's start-up
             timeout = 120 + 4 * seconds + self.heartbeat_wait_s
             p = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
-        if p.returncode not in (0, 1) or not p.stdout.strip():
+        if p.returncode not in (0, 1, NeverArmed.exit_code) or not p.stdout.strip():  # a summary, whatever the end
             errors = [ln for ln in p.stderr.splitlines() if ln.startswith("ewbd: error:")]
             why = errors[-1][len("ewbd: error: "):] if errors else (p.stderr.strip().splitlines() or ["no output"])[-1]
             raise LoopRunFailed(f"`ewbd run --backend {backend}` exit {p.returncode}: {why}")

@@ -12,7 +12,8 @@ from ewbd.config import RealtimeParams
 
 #: below this share of the period left after the tick and the wake-up, a busier machine overruns
 MIN_HEADROOM = 0.2
-#: the share of overrun ticks the arming gate allows over its window (issue 19: 1 % by default)
+#: the share of overrun ticks the arming gate allows over its window by default; a check judges
+#: with the config's own, loop.arm_gate.max_overrun_share (ewbd/loop/arm_gate.py)
 MAX_OVERRUN_SHARE = 0.01
 #: backends whose loop may arm during the check: they drive no hardware (the model; the firmware-sim on vcan)
 SIMULATED_BACKENDS = ("sim", "vcan")
@@ -179,8 +180,10 @@ class RateCheck(Check):
 
     name = "timing.rate"
 
-    def __init__(self, rt: RealtimeParams, rate_hz: float, rate_min_hz: float, figures: Figures):
+    def __init__(self, rt: RealtimeParams, rate_hz: float, rate_min_hz: float, figures: Figures,
+                 max_overrun_share: float = MAX_OVERRUN_SHARE):
         self.rt, self.rate_hz, self.rate_min_hz, self.figures = rt, rate_hz, rate_min_hz, figures
+        self.max_overrun_share = max_overrun_share  # loop.arm_gate.max_overrun_share
 
     def run(self) -> Result:
         f = self.figures
@@ -198,7 +201,7 @@ class RateCheck(Check):
         value = (f"{self.rate_hz:g} Hz: margin {margin_us:.0f} us of {period_us:g} us ({margin_us / period_us:.0%}; "
                  f"tick p99 {f.tick_us_p99:.0f} + wake-up p99 {f.wakeup_us_p99:.0f} us); "
                  f"the loop overran {share:.2%} of its ticks")
-        limit = (f"margin > 0 and overruns <= {MAX_OVERRUN_SHARE:.0%} (the arming gate); "
+        limit = (f"margin > 0 and overruns <= {self.max_overrun_share:.0%} (the arming gate); "
                  f"warn below {MIN_HEADROOM:.0%} headroom")
         if holds_hz >= self.rate_hz:  # the rate is not what is short: the wake-ups and overruns are
             lower = ()
@@ -209,7 +212,7 @@ class RateCheck(Check):
                      "can.command_timeout_s)",)
         fixes = remedies(self.rt)
         remedy = "; ".join((*fixes[:1], *lower, *fixes[1:]))
-        if margin_us <= 0 or share > MAX_OVERRUN_SHARE:
+        if margin_us <= 0 or share > self.max_overrun_share:
             return Result(Status.FAIL, value + ": the rate cannot be held", limit, remedy, figures)
         if margin_us < MIN_HEADROOM * period_us or share > 0:
             return Result(Status.WARN, value, limit, remedy, figures)

@@ -50,7 +50,10 @@ controller:
 loop:
   rate_hz: 1000.0
   auto_arm: true                 # `ewbd run` arms once the driver is healthy (`ewbd serve` never does)
-  arm_after_ticks: 100           # arm only after this many consecutive on-time ticks (0: at once)
+  arm_gate:                      # arming waits for an on-time loop (README: Arming); --fast is always on time
+    window_s: 1.0                # judged over the loop's last second (0: no gate, arm at once)
+    max_overrun_share: 0.01      # at most 1 % of the ticks in it overran ...
+    max_gap_periods: 5           # ... and no gap between two ticks was longer than 5 periods
   status_interval_s: 0.25
   realtime:                      # applied to the loop thread only; each failure is reported, never ignored
     sched_fifo_priority: null    # e.g. 80 (needs CAP_SYS_NICE)
@@ -84,6 +87,7 @@ safety:                          # each detection leads to the safe state: 0 V, 
   plausibility_band_fraction: 0.2
   plausibility_time_s: 0.02      # residual beyond the band this long: seized wedge, broken load cell
   max_consecutive_overruns: 50   # ticks in a row that each overran (a single long stall is one overrun)
+  experiment_force_margin_n: 300.0  # an ident-* experiment's force beyond its plan (0 N off the disc) by this stops it
 
 service:                         # `ewbd serve` (systemd/ewbd.service), driven with `ewbctl`
   backend: sim                   # the rig: socketcan (can.channel can0)
@@ -94,6 +98,7 @@ service:                         # `ewbd serve` (systemd/ewbd.service), driven w
   client_timeout_s: 10.0
   max_requests_per_s: 1000.0     # all clients together: the server thread's share of the CPU (and the GIL)
   request_timeout_s: 2.0
+  arm_wait_s: 1.5                # `ewbctl arm` while the arming gate is closed waits this long for it (< request_timeout_s)
   min_setpoint_n: 0.0
   max_setpoint_n: 10217.0        # setpoints and profile forces outside are refused
   max_profile_points: 100000

@@ -9,9 +9,15 @@ fault for it: it is the plant, not the driver's state machine).
 """
 from __future__ import annotations
 
-from ewbd.drivers.base import DriverState, MotorDriver, TelemetrySample, register
-from sim_backend.plant import Plant
+from ewbd.drivers.base import DriverHealth, DriverState, MotorDriver, TelemetrySample, register
+from sim_backend.plant import Plant, PlantState
 from sim_backend.sensors import Sensors
+
+# read once: an enum member's lookup and a NamedTuple's Python-level __new__ cost more than the
+# rest of a health report (``health`` is asked every period)
+_ARMED, _DISARMED = DriverState.ARMED, DriverState.DISARMED
+_new_tuple = tuple.__new__
+_INF = float("inf")
 
 
 @register
@@ -55,25 +61,40 @@ class ModelDriver(MotorDriver):
 
     def read(self, now_s: float) -> TelemetrySample:
         plant = self.plant
-        if self._t0 is None:
-            self._t0 = now_s  # plant time zero is the first read
+        t0 = self._t0
+        if t0 is None:
+            t0 = self._t0 = now_s  # plant time zero is the first read
         # whole periods elapsed (floor: a late wake-up within a period adds no step)
-        n = int((now_s - self._t0) / self._dt + 1e-6) - plant.steps
-        u = self._voltage if self._enabled else 0.0
-        if n == 1 and plant.steps - self._cmd_step < self._hold_steps:
-            plant.step(u)
+        steps = plant.steps
+        n = int((now_s - t0) / self._dt + 1e-6) - steps
+        enabled = self._enabled
+        u = self._voltage if enabled else 0.0
+        if n == 1 and steps - self._cmd_step < self._hold_steps:
+            force = plant.step(u)
         else:  # a stall: the held command for at most the watchdog's time, then 0 V
             for _ in range(n):
                 plant.step(u if plant.steps - self._cmd_step < self._hold_steps else 0.0)
+            force = plant.force_n
         x = plant.x
-        r = self.sensors.read(x[2] - plant.theta_rest_rad, x[4], plant.force_n)
-        t = self._t0 + plant.steps * self._dt  # on the loop's clock
-        self._last_sample_time = t
-        return TelemetrySample(t, r[0], r[1], r[2], r[3],
-                               DriverState.ARMED if self._enabled else DriverState.DISARMED, 0, self._enabled)
+        current, counts, angle, force = self.sensors.read(x[2] - plant.theta_rest_rad, x[4], force)
+        t = self._last_sample_time = t0 + plant.steps * self._dt  # on the loop's clock
+        return TelemetrySample(t, current, counts, angle, force, _ARMED if enabled else _DISARMED, 0, enabled)
 
     def sample_age_s(self, now_s: float) -> float:
-        return float("inf") if self._last_sample_time is None else max(0.0, now_s - self._last_sample_time)
+        last = self._last_sample_time
+        if last is None:
+            return _INF
+        age = now_s - last
+        return age if age > 0.0 else 0.0  # max(0.0, age) exactly
 
-    def plant_state(self) -> tuple[float, ...]:
+    def health(self, now_s: float) -> DriverHealth:
+        """As ``MotorDriver.health`` (no bus: nothing to wait for), built without NamedTuple's __new__
+        and with ``sample_age_s`` inline."""
+        last = self._last_sample_time
+        if last is None:
+            return _new_tuple(DriverHealth, (_INF, 0.0, 0, "ok"))
+        age = now_s - last
+        return _new_tuple(DriverHealth, (age if age > 0.0 else 0.0, 0.0, 0, "ok"))
+
+    def plant_state(self) -> PlantState:
         return self.plant.state

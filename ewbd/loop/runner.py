@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 from ewbd.drivers.base import DriverHealth, TelemetrySample
 from ewbd.events import Level
+from ewbd.loop.arm_gate import ArmGate
 from ewbd.loop.clock import Clock, Deadlines
 from ewbd.loop.cycle import ControlCycle
 from ewbd.loop.scheduling import Scheduling
@@ -34,6 +35,7 @@ NAN = float("nan")
 EVENTS_KEPT = 1000
 _NO_PLANT = (NAN, NAN, NAN, NAN, NAN, NAN)
 _STATE_CODE = {st: LOOP_STATE_CODES[st.value] for st in LoopState}
+_ARMED, _DISARMED = LoopState.ARMED, LoopState.DISARMED  # read every tick: an enum member's lookup costs ~0.1 us
 _STATS_CAPACITY = 1 << 20  # per-tick timing kept for percentiles (about 17 min at 1 kHz)
 
 # /ewb/events levels (foxglove.Log), under the names the loop's callers import
@@ -86,6 +88,10 @@ class _EndOfRun(Exception):
     """A phase of the tick ended the run (the backend or the log writer failed); its fault is latched."""
 
 
+#: why not armed: the arming gate is closed (its message, with the figures, is built only when asked for)
+_GATE_CLOSED = "the arming gate is closed"
+
+
 @dataclass
 class LoopReport:
     ticks: int = 0              # deadlines passed (executed + skipped)
@@ -100,8 +106,10 @@ class LoopReport:
     write_us: array = field(default_factory=lambda: array("f"))
     max_lateness_us: float = 0.0
     final_state: str = "disarmed"
+    fault_kind: str | None = None
     fault_cause: str | None = None
     stopped_by: str | None = None
+    never_armed: str | None = None  # an auto-arm run that did not arm: why not, as of its end
     events: deque = field(default_factory=lambda: deque(maxlen=EVENTS_KEPT))
     fault_counts: dict = field(default_factory=dict)
     event_lines_dropped: int = 0
@@ -137,6 +145,14 @@ class _TickTimes:
         return self.lateness[:m], self.compute[:m], self.read[:m], self.update[:m], self.write[:m]
 
 
+def _answer(done: Callable[[str | None], None], why: str | None) -> None:
+    """A waiting requester's answer; one that gave up must not end the loop."""
+    try:
+        done(why)
+    except Exception:  # noqa: BLE001
+        pass
+
+
 class LoopRunner:
     """The fixed-rate loop. Each tick: urgent flags -> requests -> read -> supervise -> update ->
     write -> record -> the next deadline.
@@ -145,13 +161,16 @@ class LoopRunner:
     from other threads go through ``requests`` (bounded, applied between ticks), except
     E-stop and disarm, which are flags checked at the start of every tick so that they
     are never refused or queued behind anything (``request_estop``, ``request_disarm``).
+    Arming waits for an on-time loop (``gate``, ewbd/loop/arm_gate.py): auto-arm tries at every
+    tick; an arm request may wait for the gate a bounded time (``arm_waiting``), and a disarm or
+    an E-stop meanwhile refuses it.
     """
 
     def __init__(self, *, cycle: ControlCycle, safety: Safety, clock: Clock, rate_hz: float, n_ticks: int | None,
                  sink: LogSink, epoch_offset_ns: int, auto_arm: bool, with_plant: bool, stop: threading.Event,
                  status: "queue.Queue | None" = None, status_interval_s: float = 0.25,
                  requests: "queue.Queue | None" = None, stats_capacity: int = _STATS_CAPACITY,
-                 programme: "Profile | Programme | None" = None, arm_after_ticks: int = 0,
+                 programme: "Profile | Programme | None" = None, arm_gate: ArmGate | None = None,
                  scheduling: "Scheduling | None" = None):
         self.cycle = cycle
         self.driver = cycle.driver
@@ -180,9 +199,10 @@ class LoopRunner:
         self.source = SetpointSource()
         cycle.setpoint_at = self.source.value
         self.scheduling = scheduling  # gain scheduling over mu (None: off)
-        # a simulated clock is on time by construction
-        self.arm_after_ticks = 0 if clock.simulated else arm_after_ticks
-        self.on_time_ticks = 0  # consecutive ticks without an overrun
+        # arming waits for an on-time loop (None: at once); a simulated clock is on time by construction
+        self.gate = arm_gate if arm_gate is not None and not clock.simulated else ArmGate(None, rate_hz)
+        self._arm_refusal: str | None = None  # why this run's auto-arm has not armed (as of the last tick)
+        self._arms_waiting: list = []  # (until_s, done(why)) of arms that wait for the gate (``arm_waiting``)
         self._estop_req, self._disarm_req = threading.Event(), threading.Event()
         self._estop_done: deque = deque()  # callbacks of the requesters (deque: thread-safe appends)
         self._disarm_done: deque = deque()
@@ -220,15 +240,63 @@ class LoopRunner:
     # --- state changes (loop thread only) ---
     def arm(self, t_s: float) -> str | None:
         """Arm from rest (setpoint 0 N, controller reset) if the driver is healthy and the loop
-        on time; returns why not otherwise. Arming an armed loop changes nothing."""
+        on time (the arming gate); returns why not otherwise. Arming an armed loop changes nothing."""
         if self.safety.state is LoopState.ARMED:
             return None
-        why = self.safety.healthy_for_arming(self.cycle.sample, self.driver.health(t_s))
+        why = self._arm_blocker(t_s)
         if why is not None:
-            return why
-        if self.on_time_ticks < self.arm_after_ticks:
-            return (f"the loop is not on time yet: {self.on_time_ticks} of {self.arm_after_ticks} consecutive "
-                    "ticks without an overrun (loop.arm_after_ticks)")
+            return self._refusal(why)
+        self._arm_now(t_s)
+        return None
+
+    def _arm_blocker(self, t_s: float) -> str | None:
+        """Why the loop may not arm now: the driver's (or a latched fault's) reason, else
+        ``_GATE_CLOSED`` while the arming gate is closed, else None."""
+        why = self.safety.healthy_for_arming(self.cycle.sample, self.driver.health(t_s))
+        if why is None and not self.gate.is_open(self._deadlines.k):
+            return _GATE_CLOSED
+        return why
+
+    def _refusal(self, why: str) -> str:
+        return self.gate.refusal(self._deadlines.k) if why is _GATE_CLOSED else why
+
+    def arm_waiting(self, t_s: float, wait_s: float, done: Callable[[str | None], None]) -> None:
+        """Arm as ``arm`` does, then ``done(None)``, or ``done(why)`` if it may not. While the arming
+        gate is all that is missing, wait for it, at most ``wait_s``, judged again at every tick (loop
+        thread only; a disarm or an E-stop meanwhile answers the arm refused)."""
+        why = None if self.safety.state is LoopState.ARMED else self._arm_blocker(t_s)
+        if why is _GATE_CLOSED and wait_s > 0:
+            self._arms_waiting.append((t_s + wait_s, done))
+            return
+        if why is None:
+            self._arm_now(t_s)
+        _answer(done, None if why is None else self._refusal(why))
+
+    def _waiting_arms(self, now_s: float) -> None:
+        """2b. The arms that wait for the gate: armed once it opens, refused when the driver's
+        health or a fault forbids it, or when their wait is over."""
+        armed = self.safety.state is LoopState.ARMED
+        why = None if armed else self._arm_blocker(now_s)
+        if why is None:
+            if not armed:
+                self._arm_now(now_s)
+            self._answer_waiting(None)
+        elif why is not _GATE_CLOSED:
+            self._answer_waiting(why)
+        elif any(until <= now_s for until, _ in self._arms_waiting):
+            message = self._refusal(why)
+            due = [done for until, done in self._arms_waiting if until <= now_s]
+            self._arms_waiting[:] = [(until, done) for until, done in self._arms_waiting if until > now_s]
+            for done in due:
+                _answer(done, message)
+
+    def _answer_waiting(self, why: str | None) -> None:
+        waiting, self._arms_waiting[:] = list(self._arms_waiting), []
+        for _, done in waiting:
+            _answer(done, why)
+
+    def _arm_now(self, t_s: float) -> None:
+        """The arm itself, from rest (the checks are the caller's)."""
         self.source.cancel()
         if self.scheduling is not None:
             params = self.scheduling.reset()
@@ -240,7 +308,6 @@ class LoopRunner:
         self.driver.enable()
         self.safety.arm()
         self.event(t_s, INFO, "state", "armed")
-        return None
 
     def disarm(self, t_s: float, why: str) -> None:
         """Safe state, the profile cancelled, setpoint 0 N."""
@@ -285,13 +352,16 @@ class LoopRunner:
         self._disarm_req.set()
 
     def _urgent(self, now_s: float) -> None:
-        for req, apply, waiting in ((self._estop_req, self.estop, self._estop_done),
-                                    (self._disarm_req, lambda t: self.disarm(t, "requested"), self._disarm_done)):
+        for req, apply, waiting, name in (
+                (self._estop_req, self.estop, self._estop_done, "an E-stop"),
+                (self._disarm_req, lambda t: self.disarm(t, "requested"), self._disarm_done, "a disarm")):
             if req.is_set():
                 req.clear()
                 apply(now_s)
                 while waiting:
                     waiting.popleft()(self.safety.state.value)
+                if self._arms_waiting:  # an arm waiting for the gate must not arm after it
+                    self._answer_waiting(f"{name} came while the arm waited for the arming gate")
 
     # --- the run: the tick's phases, in order (docs/architecture.md, "The tick") ---
     def run(self) -> LoopReport:
@@ -301,6 +371,7 @@ class LoopRunner:
         estop_req, disarm_req = self._estop_req, self._disarm_req
         read, supervise, update_and_write = self._read, self._supervise, self._update_and_write
         record, advance = self._record, self._advance
+        arms_waiting = self._arms_waiting  # never rebound: emptied and filled in place
         start = self.start_s
         try:
             while not stop.is_set():
@@ -314,6 +385,8 @@ class LoopRunner:
                     self._urgent(wake)                                      # 1. urgent flags
                 if requests is not None and not requests.empty():
                     self._serve_requests(wake)                              # 2. requests
+                if arms_waiting:
+                    self._waiting_arms(wake)                                # 2b. arms waiting for the gate
                 t0 = perf()
                 s, health = read(wake)                                      # 3. read
                 t1 = perf()
@@ -332,8 +405,9 @@ class LoopRunner:
         self.wall0_s = time.perf_counter()
         dl = self._deadlines = Deadlines(start, self.period_s)
         self._auto_arm_pending = self.auto_arm
+        self._arm_refusal = None
         self._end_tick = self.n_ticks
-        self.on_time_ticks = 0
+        self.gate.restart()
         self.report.ticks_executed = 0
         self._times.max_lateness_us = 0.0
         self.event(start, INFO, "state", f"{self.safety.state.value}: loop started")
@@ -351,19 +425,24 @@ class LoopRunner:
     def _supervise(self, s, health, now_s: float, k: int) -> bool:
         """4. Safety between read and update; auto-arm (`ewbd run`). True if this tick drives the motor."""
         safety = self.safety
-        if safety.state is LoopState.ARMED:
+        if safety.state is _ARMED:
             fault = safety.check(s, health, now_s)
             if fault is None and self.scheduling is not None and s is not None:
                 fault = self._schedule(s, now_s)
             if fault is not None:
                 self._fault(now_s, *fault)
-        elif self._auto_arm_pending and safety.state is LoopState.DISARMED:
-            if self.arm(now_s) is None:
+        elif self._auto_arm_pending and safety.state is _DISARMED:
+            why = self._arm_blocker(now_s)
+            if why is None:
+                self._arm_now(now_s)
                 self._auto_arm_pending = False
+                self._arm_refusal = None
                 self.source.start(self.programme, now_s - self.start_s)
                 if self.n_ticks is not None:
                     self._end_tick = k + self.n_ticks
-        return safety.state is LoopState.ARMED
+            else:
+                self._arm_refusal = why  # the run's end says why, if it never arms
+        return safety.state is _ARMED
 
     def _schedule(self, s, now_s: float) -> tuple[str, str] | None:
         """The mu estimate (a fault near self-locking), then the gain set it asks for, bumplessly."""
@@ -449,11 +528,9 @@ class LoopRunner:
         clock, dl = self.clock, self._deadlines
         missed = dl.advance(clock.now())
         if missed:
-            self.on_time_ticks = 0
             self.overruns = dl.overruns
+            self.gate.overrun(k, missed)
             self.event(clock.now(), WARNING, "overrun", f"tick {k} overran: skipped {missed} period(s)")
-        else:
-            self.on_time_ticks += 1
         if armed:
             fault = self.safety.overrun(missed)
             if fault is not None:
@@ -475,6 +552,9 @@ class LoopRunner:
         if self.sink.writer_error is not None:
             self._writer_fault()
         rep.final_state = safety.state.value  # the state the run ended in (before the exit's disarm)
+        rep.never_armed = self._never_armed() if self._auto_arm_pending else None
+        if self._arms_waiting:
+            self._answer_waiting("the loop stopped while the arm waited for the arming gate")
         if safety.state is LoopState.ARMED:
             safety.disarm()
             self.source.cancel()
@@ -490,9 +570,16 @@ class LoopRunner:
         rep.skipped_periods = dl.skipped
         rep.lateness_us, rep.compute_us, rep.read_us, rep.update_us, rep.write_us = times.values()
         rep.max_lateness_us = times.max_lateness_us
-        rep.fault_cause = safety.fault_cause
+        rep.fault_kind, rep.fault_cause = safety.fault_kind, safety.fault_cause
         rep.fault_counts = dict(safety.counts)
         return rep
+
+    def _never_armed(self) -> str:
+        """Why an auto-arm run did not arm: the last tick's reason, the gate's with its figures at the end."""
+        why = self._arm_refusal
+        if why is None:
+            return "the run ended before its first tick"
+        return self._refusal(why)
 
     def _record_final(self, k: int) -> None:
         """The safe-state command as the log's last /ewb/control message: the log shows how it ended."""
@@ -505,8 +592,8 @@ class LoopRunner:
         if s is None:
             return
         self.cycle.setpoint_n = 0.0
-        # the report's overruns are still the previous run's here (0 in a first run): as the log has always had them
-        self._log_tick(k, self.epoch_offset_ns + round(now * 1e9), s, 0.0, False, NAN, NAN, self.report.overruns)
+        # this run's overruns, as every tick record has them (the report's are set only after this)
+        self._log_tick(k, self.epoch_offset_ns + round(now * 1e9), s, 0.0, False, NAN, NAN, self._deadlines.overruns)
 
     def _serve_requests(self, now_s: float) -> None:
         """Control requests from other threads, applied between ticks (never blocks)."""

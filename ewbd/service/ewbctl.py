@@ -3,9 +3,11 @@
     ewbctl [--socket PATH] [--json] [--timeout S] COMMAND ...
     commands: status | arm | disarm | estop | reset | stop | setpoint N | run PROFILE | log rotate | set KEY VALUE
 
-``estop`` sends ``{"cmd": "estop"}``: the daemon never refuses it (it bypasses the request
-queue), sends PC_EStop and puts the loop in the safe state within one tick, latched as a
-fault until ``reset``. ``--timeout S`` is the reply timeout, more than 0 and at most 3600 s.
+``arm`` may wait for the daemon's arming gate (up to ``service.arm_wait_s``, 1.5 s, below the
+default ``--timeout``). ``estop`` sends ``{"cmd": "estop"}``: the daemon never refuses it (it
+bypasses the request queue), sends PC_EStop and puts the loop in the safe state within one tick,
+latched as a fault until ``reset``. ``--timeout S`` is the reply timeout, more than 0 and at most
+3600 s.
 
 PROFILE is ``step:FORCE_N[@T_S]``, ``programme``, or a YAML file that ewbctl reads itself
 and sends as ``{"points": ...}`` (the daemon never opens a client's path).
@@ -216,7 +218,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="reply timeout in seconds, in (0, 3600] (default 5)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sub.add_parser("status", help="state, setpoint, force, loop figures")
-    sub.add_parser("arm", help="arm (the loop checks the driver is healthy)")
+    sub.add_parser("arm", help="arm (the loop checks the driver is healthy and waits up to service.arm_wait_s "
+                               "for the arming gate)")
     sub.add_parser("disarm", help="to the safe state: 0 V, output disabled")
     sub.add_parser("estop", help="emergency stop: PC_EStop, safe state within one tick, latched until reset; "
                                  "never refused")

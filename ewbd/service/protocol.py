@@ -4,6 +4,8 @@ Requests (``id`` is optional on every request and echoed in the reply)::
 
     {"cmd": "status"}
     {"cmd": "arm"} / {"cmd": "disarm"} / {"cmd": "reset"} / {"cmd": "stop"} / {"cmd": "log_rotate"}
+                                                               # arm: answered once armed or refused
+                                                               # (it may wait for the arming gate)
     {"cmd": "estop"}                                           # never queued, never refused: latched until reset
     {"cmd": "setpoint", "value": 5000.0}                      # N, finite, within the limits
     {"cmd": "run", "profile": "step:5000@0.2"}                 # or "programme"

@@ -95,6 +95,7 @@ class Service:
         self._log_opened_s = 0.0
         self._rotate_now = threading.Event()
         self._done = threading.Event()
+        self._received_s = 0.0  # of the request the loop applies (``_apply``)
         self.view = None  # the live view (ewbd/live.py, service.live_view): one for every log file
         self.live_dropped = 0  # batches the writers of the closed files could not hand to it
         _check_log_dir(self.log_dir)  # made only once the control socket exists
@@ -155,10 +156,18 @@ class Service:
     # ------------------------------------------------------------------ requests
     def _submit(self, fn) -> "Future | dict":
         """fn(runner, now_s) for the loop thread, between two ticks: the Future of its answer
-        (the control server waits for it without blocking), or the busy reply."""
+        (the control server waits for it without blocking), or the busy reply. fn may answer
+        with a Future of its own (a deferred reply, e.g. an arm waiting for the gate): the
+        answer is that one's result, whenever the loop gives it."""
         reply: Future = Future()
+
+        def answer(result) -> None:
+            if isinstance(result, Future):
+                result.add_done_callback(lambda done: reply.set_result(done.result()))
+            else:
+                reply.set_result(result)
         try:
-            self.requests.put_nowait((fn, reply.set_result))
+            self.requests.put_nowait((fn, answer))
         except queue.Full:
             return {"ok": False, "error": "busy: too many requests queued for the control loop"}
         return reply
@@ -197,7 +206,8 @@ class Service:
         in_server = self.IN_SERVER.get(cmd.name)
         if in_server is not None:
             return in_server(self, cmd)
-        return self._submit(lambda runner, now_s: self._apply(cmd, runner, now_s))
+        received_s = self.runner.clock.now()
+        return self._submit(lambda runner, now_s: self._apply(cmd, runner, now_s, received_s))
 
     # the commands answered here, in the control server's thread
     def _status(self, _cmd) -> dict:
@@ -220,17 +230,25 @@ class Service:
         self._rotate_now.set()
         return {"ok": True, "message": "rotation requested"}
 
-    def _apply(self, cmd, runner, now_s) -> dict:
-        """In the loop thread: the state changes a request asks for."""
+    def _apply(self, cmd, runner, now_s, received_s: float) -> "dict | Future":
+        """In the loop thread: the state changes a request asks for. ``received_s``: when the server
+        took it (loop clock), kept for the handler's call (loop thread only, one request at a time)."""
+        self._received_s = received_s
         return self.IN_LOOP[cmd.name](self, cmd, runner, now_s)
 
     # the commands applied in the loop thread, between two ticks
-    def _arm(self, _cmd, runner, now_s) -> dict:
+    def _arm(self, _cmd, runner, now_s) -> "dict | Future":
+        """Armed now, or refused with the reason; while only the arming gate is closed, a deferred
+        reply: the loop waits for the gate until service.arm_wait_s after the server took the
+        request (so the answer comes before request_timeout_s), then arms or refuses with the
+        gate's figures."""
         if runner.safety.state is LoopState.ARMED:
             return {"ok": True, "state": "armed", "message": "already armed"}
-        why = runner.arm(now_s)
-        return {"ok": why is None, **({"error": f"cannot arm: {why}"} if why else
-                                      {"state": "armed", "setpoint_n": 0.0})}
+        answer: Future = Future()
+        wait_s = self._received_s + self.sv.arm_wait_s - now_s  # what is left of it (the queue, a late tick)
+        runner.arm_waiting(now_s, wait_s, lambda why: answer.set_result(
+            {"ok": False, "error": f"cannot arm: {why}"} if why else {"ok": True, "state": "armed", "setpoint_n": 0.0}))
+        return answer.result() if answer.done() else answer
 
     def _reset(self, _cmd, runner, now_s) -> dict:
         if not runner.reset_fault(now_s):
@@ -336,11 +354,15 @@ class Service:
                 except Exception as exc:  # noqa: BLE001  the old file keeps going
                     r.event(r.clock.now(), WARNING, "log", f"rotation failed: {exc}")
 
-    def serve(self) -> dict:
+    def serve(self, early: EarlySignals | None = None) -> dict:
+        """Serve until stopped. ``early``: the stop signals the command line installed first (it
+        restores them); else installed here."""
         server = None
         notify = LoopNotifier(self.notifier, self.runner, self.config.loop.status_interval_s, self._describe)
         supervisor = threading.Thread(target=self._supervise, name="ewbd-supervisor", daemon=True)
-        early = EarlySignals().install()  # a stop during start-up: honoured once the loop runs
+        own_signals = early is None
+        if early is None:
+            early = EarlySignals().install()  # a stop during start-up: honoured once the loop runs
         try:
             sv = self.sv
             # the socket first: a second instance or a bad socket path leaves no log file behind
@@ -371,7 +393,8 @@ class Service:
                 server.stop()
             stats = safe_close(self.driver, self.sink)
             live = self.view.stop() if self.view is not None else None
-            early.restore()  # only now: a stop signal until here must not kill a log being closed
+            if own_signals:
+                early.restore()  # only now: a stop signal until here must not kill a log being closed
         return {"stopped_by": rep.stopped_by, "final_state": rep.final_state, "fault_kind": self.runner.safety.fault_kind,
                 "ticks": rep.ticks,
                 "rotations": self.rotations, "log": str(self.sink.path), "writer_error": stats.writer_error,

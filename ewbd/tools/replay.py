@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from ewbd.config import (  # the loader's own merge and --set: one config schema
-    EwbdConfig, apply_set, build_config, default_config_text, merge_config, parse_yaml, read_config_file)
+    EwbdConfig, apply_set, build_config, default_config_text, merge_config, parse_yaml, read_config_file,
+    without_retired)
 from ewbd.controller import PID, ControllerParams
 from ewbd.drivers.base import DriverState, MotorDriver, TelemetrySample
 from ewbd.tools.plotting import save_figure
@@ -147,7 +148,7 @@ def log_config(log, path: str, config_file: str | None, overrides: list[str]) ->
         raise LogReadError(f"log file {path}: the 'config' metadata is not a mapping of sections")
     # what the controller depends on: its own section and the loop's (the rate); the other sections
     # stay the defaults, so that a log keeps replaying when keys of unrelated sections change
-    data = merge_config(data, {k: v for k, v in recorded.items() if k in REPLAYED_SECTIONS})
+    data = merge_config(data, {k: v for k, v in without_retired(recorded).items() if k in REPLAYED_SECTIONS})
     user_keys: set[str] = set()
     if config_file is not None:
         user = parse_yaml(read_config_file(config_file), str(config_file)) or {}

@@ -35,8 +35,8 @@ def vcan_env() -> VcanEnvironment:
     try:  # measured once for the session: every guest test's rate and timeouts come from it
         print(f"[vcan] {env.speed.describe()}")
     except (VcanHarnessError, subprocess.TimeoutExpired) as exc:
-        env.close()
-        unavailable(f"the speed probe in the guest failed: {exc}")
+        env.close()  # the vcan is there: a probe that fails (a slow host included) is a failure, not a skip
+        pytest.fail(f"the speed probe in the guest failed: {exc}", pytrace=False)
     try:
         yield env
     finally:

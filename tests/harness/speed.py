@@ -21,9 +21,9 @@ leaves it):
 
 The reference guest: this project's 2-core AMD EPYC VM, quiet (load <= 3), a UML guest per run:
 medians of 8 probes ``tick_us`` 3.4, ``frame_us`` 26, ``start_s`` 0.38 (a probe there reads a
-factor of 1.0-1.3; at load 11, other test suites and ``stress-ng --cpu 2 --cpu-load 60`` beside
-it, 2.9-3). The tests' nominal
-values (200 Hz, telemetry timeout 0.25 s, ...) were measured to hold there.
+factor of 1.0-1.3; with other test suites and ``stress-ng --cpu 2 --cpu-load 60`` beside it, 1.4-3,
+changing by the minute). The tests' nominal values (200 Hz, telemetry timeout 0.25 s, ...) were
+measured to hold there.
 
 Used on the host (``tests/harness/vcan.py``: ``VcanEnvironment.speed``, measured once per
 session) and, as a script, inside the systemd guest (``python3 speed.py IFACE --systemd-edit
@@ -83,7 +83,7 @@ class GuestSpeed:
         return max(min(nominal_hz, MIN_RATE_HZ), rate)
 
     def describe(self) -> str:
-        forced = f" (forced by EWBD_GUEST_FACTOR; measured " if self.forced_factor is not None else " ("
+        forced = " (forced by EWBD_GUEST_FACTOR; measured " if self.forced_factor is not None else " ("
         return (f"guest speed factor {self.factor:.2f}{forced}bare numpy+PID tick {self.tick_us:.1f} us, "
                 f"CAN frame {self.frame_us:.0f} us, process start {self.start_s:.2f} s, longest 2 ms sleep "
                 f"{self.stall_ms:.1f} ms; reference {REF_TICK_US:g} us / {REF_FRAME_US:g} us / {REF_START_S:g} s)")
@@ -105,20 +105,24 @@ def _forced_factor() -> float | None:
 
 
 # ------------------------------------------------------------------------- arming gate
-def arm_gate_settings(on_time_s: float | None, rate_hz: float) -> dict[str, object]:
+def arm_gate_settings(on_time_s: float | None, rate_hz: float | None = None) -> dict[str, object]:
     """The arming gate of a test run (a guest's above all), as config settings (key -> value). The
     one place in the tests that names the gate's keys.
 
     ``None``: arm at once. A guest may never give the loop the on-time stretch the rig's gate asks
     for (one CPU for the daemon, its log writer, the firmware-sim and candump: tens of overruns a
     second under load), so a run that must arm whatever the guest does opens the gate.
-    ``on_time_s``: the loop must have been on time that long first (e.g. past the log writer's
-    start, which takes the guest's one CPU for ~1 s), for a test that drives the brake as soon as
-    it armed and judges what the loop made of it.
+    ``on_time_s``: the loop must have been on time that long first (e.g. past the stalls a guest
+    shows in a run's first second: "tick 0 overran: skipped 295 period(s)" was measured under load),
+    for a test that drives the brake as soon as it armed and judges what the loop made of it.
+    ``rate_hz``, the run's rate: the window gate is set in seconds and needs none (accepted, so that a
+    caller need not know which gate it is).
     """
     if on_time_s is None:
-        return {"loop.arm_after_ticks": 0}
-    return {"loop.arm_after_ticks": max(1, round(on_time_s * rate_hz))}
+        return {"loop.arm_gate.window_s": 0}
+    # on time throughout the window: no overrun, no period skipped (as loop.arm_after_ticks was)
+    return {"loop.arm_gate.window_s": on_time_s, "loop.arm_gate.max_overrun_share": 0,
+            "loop.arm_gate.max_gap_periods": 1}
 
 
 def set_args(settings: dict[str, object]) -> str:
@@ -166,7 +170,7 @@ class GuestTiming:
         too (the firmware-sim's), which the daemon checks its rate against (2 commands within it:
         below 100 Hz the default 0.02 s refuses the rate)."""
         return f"--rate {self.rate_hz:g} " + set_args({
-            **arm_gate_settings(self.arm_on_time_s, self.rate_hz),
+            **arm_gate_settings(self.arm_on_time_s),
             "can.telemetry_timeout_s": self.telemetry_timeout_s, "can.heartbeat_wait_s": self.heartbeat_wait_s,
             "can.heartbeat_timeout_s": self.heartbeat_timeout_s, "can.command_timeout_s": self.command_timeout_s})
 
@@ -187,7 +191,7 @@ def systemd_settings(speed: GuestSpeed) -> dict[str, object]:
     """The systemd guest's config edit derived from its speed (merged over ewbd-guest.yaml)."""
     rate = speed.rate_hz_for(SYSTEMD_RATE_HZ)
     out: dict[str, object] = {"loop.rate_hz": rate}
-    out.update(arm_gate_settings(SYSTEMD_ARM_ON_TIME_S, rate))
+    out.update(arm_gate_settings(SYSTEMD_ARM_ON_TIME_S))
     out.update({k: round(speed.scaled(v), 3) for k, v in SYSTEMD_CAN_S.items()})
     return out
 

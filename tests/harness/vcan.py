@@ -55,6 +55,9 @@ _IFF_UP = 0x1
 _GUEST_NO_RESULT = "with-vcan: guest ended without a result"
 
 _last_reason: str = ""
+#: measured speeds by (kind, interface): once per process (a pytest session), whichever module's
+#: fixture or environment asks first
+_speeds: dict[tuple[str, str], GuestSpeed] = {}
 
 
 class VcanHarnessError(RuntimeError):
@@ -137,13 +140,29 @@ class VcanEnvironment:
     # ---------------------------------------------------------------- speed
     @property
     def speed(self) -> GuestSpeed:
-        """Where the commands run, measured once (tests/harness/speed.py: ~1.5 s and one guest boot):
+        """Where the commands run, measured once a session (tests/harness/speed.py: ~1.5 s and one boot):
         the guest tests' rates, run lengths and timeouts come from it (``scaled``, ``rate_hz_for``)."""
         if self._speed is None:
-            cp = self.run([sys.executable, str(HARNESS_DIR / "speed.py"), self.interface], timeout_s=60)
-            if cp.returncode != 0:
-                raise VcanHarnessError(f"speed probe failed (rc={cp.returncode}): {_tail(cp.stderr)}", cp)
-            self._speed = GuestSpeed.from_json(cp.stdout)
+            key = (self.kind, self.interface)
+            if key not in _speeds:
+                cp = self.run([sys.executable, str(HARNESS_DIR / "speed.py"), self.interface], timeout_s=60)
+                if cp.returncode != 0:
+                    raise VcanHarnessError(f"speed probe failed (rc={cp.returncode}): {_tail(cp.stderr)}", cp)
+                _speeds[key] = GuestSpeed.from_json(cp.stdout)
+            self._speed = _speeds[key]
+        return self._speed
+
+    def remeasure(self) -> GuestSpeed:
+        """Measure again, for the rest of the session: a test that records again because the guest's
+        timing spoiled a run takes the slower of the session's figure and the one of now (the host's
+        load changes over a session: factors of 1.4 and 2.4 were measured minutes apart here; a rate
+        too low costs a little test time, one too high the run)."""
+        key = (self.kind, self.interface)
+        before = _speeds.pop(key, None)
+        self._speed = None
+        now = self.speed
+        if before is not None and before.factor > now.factor:
+            _speeds[key] = self._speed = before
         return self._speed
 
     def scaled(self, seconds: float) -> float:

@@ -44,10 +44,12 @@ off() { echo "sd-preinit: $*" > /dev/console; echo "$*" > "$RUN/preinit-error" 2
 mount -t proc proc /proc || off "mount proc"
 mount -t sysfs sysfs /sys
 mountpoint -q /dev || mount -t devtmpfs devtmpfs /dev
-# finit_module(2) through perl (perl-base is Essential): no kmod needed
+# finit_module(2) through perl (perl-base is Essential): no kmod needed. binfmt_misc too: systemd-binfmt
+# mounts it for the host's /usr/lib/binfmt.d, and without kmod on the host nothing could load it on
+# demand (the boot was "degraded": proc-sys-fs-binfmt_misc.mount failed)
 perl -e 'for $m (@ARGV) { open(my $f, "<", "$ENV{sdmods}/kernel/$m.ko") or die "$m: $!\n";
            my $p = ""; syscall(313, fileno($f), $p, 0) == 0 or $!{EEXIST} or die "finit_module $m: $!\n"; }' \
-  fs/overlayfs/overlay fs/autofs/autofs4 drivers/net/can/dev/can-dev drivers/net/can/vcan net/can/can net/can/can-raw net/can/can-bcm \
+  fs/overlayfs/overlay fs/autofs/autofs4 fs/binfmt_misc drivers/net/can/dev/can-dev drivers/net/can/vcan net/can/can net/can/can-raw net/can/can-bcm \
   || off "module load failed"
 OV=$RUN/ov; mount -t tmpfs -o mode=755 tmpfs "$OV" || off "tmpfs"   # (made by with-systemd.sh: / is read-only here)
 NR=$OV/root; mkdir -p "$OV/upper" "$OV/work" "$NR"
@@ -98,6 +100,9 @@ EOU
 MASK="getty@.service serial-getty@.service console-getty.service autovt@.service systemd-timesyncd.service
  e2scrub_reap.service systemd-pstore.service apt-daily.timer apt-daily-upgrade.timer dpkg-db-backup.timer
  e2scrub_all.timer fstrim.timer man-db.timer postgresql.service"
+# a host without kmod (.ci/apt-packages.txt has it; a bare pytest run may not): its static device nodes
+# unit fails ("Failed to locate executable /bin/kmod") and the boot counts as degraded
+command -v kmod >/dev/null || MASK="$MASK kmod-static-nodes.service"
 ifs=${SD_IFACES-can0}
 date +%s.%N > "$RUN/t_start"
 # The guest runs a 200 Hz closed loop and systemd's 2 s watchdog on ONE host CPU: on a loaded host
