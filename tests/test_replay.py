@@ -212,3 +212,13 @@ def test_gain_scheduled_run_replays_bit_for_bit(tmp_path):
     kinds = [c["change"].split(":")[0] for c in s["run_time_changes"]]
     assert any(k.startswith("scheduled set") for k in kinds) and s["unreplayable_changes"] == []
     assert s["samples_armed"] > 15_000 and s["max_abs_diff_v"] == 0.0 and s["bit_exact"], s
+
+
+def test_a_log_recorded_below_100_hz_replays(tmp_path):
+    """A slow rate needs a longer command watchdog (config's allowed range); replay takes the
+    log's can.command_timeout_s with its rate, so the log replays as recorded, bit for bit."""
+    log = tmp_path / "slow.mcap"
+    ewbd("run", "--fast", "--rate", "60", "--set", "can.command_timeout_s=0.5", "--profile", "step:3000@0.1",
+         "--duration", "1.5", "--log", str(log))
+    s = replay_json(log)
+    assert s["samples_armed"] > 60 and s["bit_exact"] and s["max_abs_diff_v"] == 0.0

@@ -149,6 +149,11 @@ def log_config(log, path: str, config_file: str | None, overrides: list[str]) ->
     # what the controller depends on: its own section and the loop's (the rate); the other sections
     # stay the defaults, so that a log keeps replaying when keys of unrelated sections change
     data = merge_config(data, {k: v for k, v in without_retired(recorded).items() if k in REPLAYED_SECTIONS})
+    # the one key outside them that the rate is validated against (its allowed range): a log
+    # recorded below 100 Hz carried a longer command watchdog, else its rate would be refused
+    watchdog = (recorded.get("can") or {}).get("command_timeout_s") if isinstance(recorded.get("can"), dict) else None
+    if watchdog is not None:
+        data = merge_config(data, {"can": {"command_timeout_s": watchdog}})
     user_keys: set[str] = set()
     if config_file is not None:
         user = parse_yaml(read_config_file(config_file), str(config_file)) or {}
