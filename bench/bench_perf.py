@@ -29,7 +29,8 @@ Sections (each pair run one after the other, never at the same time; --pairs N, 
 * ``fast``: pairs of whole processes, wall time around the subprocess as a user sees it:
   ``ewbd run --fast --profile programme --log FILE`` (30.5 s simulated), and the margin
   ``--duration 20.5`` minus ``--duration 0.5`` (20 s simulated per difference); the margin
-  also in CPU seconds of the process and its writer (what a busy machine's waits leave out).
+  also in CPU seconds of the process and its writer (what a busy machine's waits leave out), and
+  the loop's own: 20.5 s over the 20.5 s run's ``loop.wall_s`` (its summary; no start-up in it).
 * ``startup``: ``ewbd run --duration 0.5 --log FILE --json`` in real time: from the launch to
   the first tick's log time (its deadline, on the wall clock), read back from the log.
 * ``report``: ``ewbd report LOG`` of a 30.5 s log (the fast mode's programme log) as a whole
@@ -264,20 +265,33 @@ def timed(cmd: list[str], tree: Path | None, cwd: Path) -> float:
 
 def timed_cpu(cmd: list[str], tree: Path | None, cwd: Path) -> tuple[float, float]:
     """(wall, CPU) seconds of the process; CPU counts its writer process too."""
+    return timed_out(cmd, tree, cwd)[:2]
+
+
+def timed_out(cmd: list[str], tree: Path | None, cwd: Path) -> tuple[float, float, str]:
+    """(wall, CPU) seconds of the process, and its stdout."""
     t0, c0 = time.perf_counter(), _children_cpu_s()
-    p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=cwd, env=env_for(tree))
+    p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd, env=env_for(tree))
     dt, dc = time.perf_counter() - t0, _children_cpu_s() - c0
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)}: exit {p.returncode}: {p.stderr[-2000:]}")
-    return dt, dc
+    return dt, dc, p.stdout
 
 
 def fast_run(tree, tmp: Path, duration: float | None, log: Path) -> tuple[float, float]:
     """(wall, CPU) seconds of ``ewbd run --fast``."""
-    cmd = ewbd_cmd() + ["run", "--fast", "--profile", "programme", "--log", str(log), "--overwrite"]
+    return fast_run_loop(tree, tmp, duration, log)[:2]
+
+
+def fast_run_loop(tree, tmp: Path, duration: float | None, log: Path) -> tuple[float, float, float]:
+    """(wall, CPU, the loop's own wall) seconds of ``ewbd run --fast --json``: the last from its
+    summary (``loop.wall_s``: the run's ticks with full logging, the writer beside it, without the
+    process's start-up and exit)."""
+    cmd = ewbd_cmd() + ["run", "--fast", "--profile", "programme", "--log", str(log), "--overwrite", "--json"]
     if duration is not None:
         cmd += ["--duration", repr(duration)]
-    return timed_cpu(cmd, tree, tmp)
+    wall, cpu, out = timed_out(cmd, tree, tmp)
+    return wall, cpu, json.loads(out)["loop"]["wall_s"]
 
 
 def startup_s(tree, tmp: Path) -> float:
@@ -315,14 +329,17 @@ def section_processes(args, tmp: Path, which: list[str]) -> dict:
             if "fast" in which:
                 whole, _ = fast_run(tree, tmp, None, tmp / "f.mcap")
                 short, short_cpu = fast_run(tree, tmp, 0.5, tmp / "f.mcap")
-                long_, long_cpu = fast_run(tree, tmp, 20.5, tmp / "f.mcap")
+                long_, long_cpu, loop_s = fast_run_loop(tree, tmp, 20.5, tmp / "f.mcap")
                 margin = 20.0 / max(long_ - short, 1e-9)
                 # per CPU second of the process and its writer: on a busy machine wall time also counts the waits
                 margin_cpu = 20.0 / max(long_cpu - short_cpu, 1e-9)
+                margin_loop = 20.5 / loop_s  # the loop's own run (no start-up noise), the writer beside it
                 add("fast programme whole (s)", tree_name, whole)
                 add("fast margin (x real time)", tree_name, margin)
                 add("fast margin, CPU (sim s per CPU s)", tree_name, margin_cpu)
-                line.append(f"{tree_name}: fast {whole:.3f} s, margin {margin:.0f}x (CPU {margin_cpu:.0f}x)")
+                add("fast loop, 20.5 s run (x real time)", tree_name, margin_loop)
+                line.append(f"{tree_name}: fast {whole:.3f} s, margin {margin:.0f}x (CPU {margin_cpu:.0f}x, "
+                            f"loop {margin_loop:.0f}x)")
             if "startup" in which:
                 st = startup_s(tree, tmp)
                 add("start-up to the first tick (s)", tree_name, st)
