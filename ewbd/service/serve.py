@@ -184,8 +184,12 @@ class Service:
 
     def status(self) -> dict:
         r, s = self.runner, self.runner.cycle.sample
-        return {"ok": True, "state": r.safety.state.value, "fault": r.safety.fault_cause, "tick": r.tick_count,
-                "rate_hz": self.config.loop.rate_hz, "overruns": r.overruns, "setpoint_n": r.cycle.setpoint_n,
+        # read from the server thread: an E-stop or fault taken at this tick's start has set the
+        # setpoint to 0 N before the tick's hold phase writes it, so a loop not armed reports 0 N
+        state = r.safety.state
+        setpoint_n = r.cycle.setpoint_n if state is LoopState.ARMED else 0.0
+        return {"ok": True, "state": state.value, "fault": r.safety.fault_cause, "tick": r.tick_count,
+                "rate_hz": self.config.loop.rate_hz, "overruns": r.overruns, "setpoint_n": setpoint_n,
                 "force_n": None if s is None else s.force_n, "source": self.source.describe(),
                 "backend": self.backend, "log_file": str(self.sink.path) if self.sink.path else None,
                 "log_dropped_ticks": self.sink.dropped_ticks, "uptime_s": time.monotonic() - self.started_s,
