@@ -41,15 +41,20 @@ if TYPE_CHECKING:
     from ewbd.live import LiveView
     from ewbd.mcaplog.writer import McapLogger
 
-__all__ = ["EarlySignals", "EventPrinter", "make_runner", "new_logger", "open_backend", "run_threaded",
+__all__ = ["EarlySignals", "EventPrinter", "backend_class", "make_runner", "new_logger", "open_backend", "run_threaded",
            "safe_close", "start_live_view"]
+
+
+def backend_class(backend: str) -> type[MotorDriver]:
+    """The driver class registered under ``backend``; an unknown name is bad input."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend {backend}: unknown (available: {', '.join(sorted(BACKENDS))})")
+    return BACKENDS[backend]
 
 
 def open_backend(config: EwbdConfig, backend: str, channel: str | None, fast: bool) -> MotorDriver:
     """The driver, opened: raises before anything else starts (missing interface, no heartbeat...)."""
-    if backend not in BACKENDS:
-        raise ConfigError(f"--backend {backend}: unknown (available: {', '.join(sorted(BACKENDS))})")
-    cls = BACKENDS[backend]
+    cls = backend_class(backend)
     if fast and not cls.supports_fast:
         raise ConfigError(f"--fast needs a backend with a simulated clock (sim), not {backend}")
     if cls.on_bus:

@@ -105,14 +105,12 @@ def _checked_seconds(seconds: float) -> float:
 
 def cmd_check(args) -> int:
     from ewbd.config import load_config
-    from ewbd.drivers import BACKENDS
+    from ewbd.runtime import backend_class
     from ewbd.safety import check_timeouts_fit_rate
     seconds = _checked_seconds(args.seconds)
     config, _raw = load_config(args.config, args.overrides)
     backend = args.backend or config.service.backend
-    if backend not in BACKENDS:
-        raise ConfigError(f"--backend {backend}: unknown (available: {', '.join(sorted(BACKENDS))})")
-    if BACKENDS[backend].on_bus:
+    if backend_class(backend).on_bus:
         check_timeouts_fit_rate(config)  # refused as `ewbd run` refuses it: bad input, not a finding
     overrides = tuple(args.overrides)
     probe = EwbdRun(args.config, overrides, args.channel, _probe_profile(config, seconds), config.can.heartbeat_wait_s)
