@@ -14,9 +14,14 @@ reference step gives the derivative kick a continuous controller gives.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
 from ewbd.config import ControllerParams, Method
 
-__all__ = ["PID", "ControllerParams", "Method", "integral_coefficients", "derivative_coefficients"]
+__all__ = ["PID", "BatchPID", "ControllerParams", "Method", "integral_coefficients", "derivative_coefficients"]
 
 def integral_coefficients(ki: float, dt_s: float, method: Method) -> tuple[float, float]:
     """(bi0, bi1) of I(z) = (bi0 + bi1 z^-1)/(1 - z^-1) for Ki/s."""
@@ -149,3 +154,79 @@ class PID:
         self.voltage_cmd_v = u_sat
         self.saturated = sat
         return u_sat
+
+
+class BatchPID:
+    """N controllers updated together (the batched engine's ``PID``): each key of
+    ``ControllerParams`` the base value or an array over the samples (the anti-windup mode and
+    the derivative placement too). The coefficients come from the same functions as ``PID``'s,
+    and ``update`` is ``PID.update`` with each branch a mask (tests/test_engine_batch.py ties
+    the two on every sample)."""
+
+    def __init__(self, base: ControllerParams, overrides: Mapping[str, Any], n: int, dt_s: float):
+        unknown = sorted(set(overrides) - set(type(base).model_fields))
+        if unknown:
+            raise KeyError(f"controller has no key {unknown[0]!r}")
+
+        def value(name: str, kind: type = float) -> np.ndarray:
+            v = overrides.get(name, getattr(base, name))
+            return np.broadcast_to(np.asarray(v, dtype=object if kind is str else kind), (n,))
+        kp, ki, kd, tf = value("kp"), value("ki"), value("kd"), value("tf")
+        self.bi0, self.bi1 = _by_method(integral_coefficients, value("integral_method", str), ki, dt_s)
+        self.bd0, self.bd1, self.ad1 = _by_method(derivative_coefficients, value("derivative_method", str),
+                                                  kd, tf, dt_s)
+        self._kp, self._b = kp, value("setpoint_weight")
+        self._c = np.where(value("derivative_on", str) == "error", 1.0, 0.0)
+        self._umin, self._umax = value("output_min_v"), value("output_max_v")
+        aw = value("anti_windup", str)
+        self._clamping = aw == "clamping"
+        tt = _tracking_time(kp, ki, kd, overrides.get("tracking_time_s", base.tracking_time_s), n)
+        self._kt = np.where(aw == "back_calculation", dt_s / tt, 0.0)
+        zeros = np.zeros(n)
+        self._e_prev, self._dx_prev = zeros, zeros
+        self.p_term_v = self.i_term_v = self.d_term_v = self.voltage_cmd_v = zeros
+        self.saturated = np.zeros(n, dtype=bool)
+
+    def update(self, setpoint_n: float, measurement_n: np.ndarray) -> np.ndarray:
+        e = setpoint_n - measurement_n
+        p = self._kp * (self._b * setpoint_n - measurement_n)
+        i_prev = self.i_term_v
+        i = i_prev + self.bi0 * e + self.bi1 * self._e_prev
+        dx = self._c * setpoint_n - measurement_n
+        d = self.bd0 * dx + self.bd1 * self._dx_prev - self.ad1 * self.d_term_v
+        u = p + i + d
+        u_sat = np.minimum(np.maximum(u, self._umin), self._umax)
+        sat = u_sat != u
+        self.p_term_v, self.d_term_v = p, d
+        # back-calculation where configured (kt 0 elsewhere: i + 0 * (u_sat - u) is i); conditional
+        # integration holds the integral where it would push further into the limit
+        i_aw = i + self._kt * (u_sat - u)
+        hold = sat & self._clamping & (((u > u_sat) & (i > i_prev)) | ((u < u_sat) & (i < i_prev)))
+        self.i_term_v = np.where(hold, i_prev, i_aw)
+        self._e_prev, self._dx_prev = e, dx
+        self.voltage_cmd_v, self.saturated = u_sat, sat
+        return u_sat
+
+
+def _by_method(coefficients, methods: np.ndarray, *args) -> tuple[np.ndarray, ...]:
+    """``coefficients(*args, dt_s, method)`` per sample, grouped by discretization method."""
+    *gains, dt_s = args
+    out = None
+    for method in np.unique(methods):
+        sel = methods == method
+        part = coefficients(*(g[sel] for g in gains), dt_s, method)
+        if out is None:
+            out = [np.zeros(len(methods)) for _ in part]
+        for o, v in zip(out, part):
+            o[sel] = v
+    return tuple(out)
+
+
+def _tracking_time(kp: np.ndarray, ki: np.ndarray, kd: np.ndarray, tracking_time_s, n: int) -> np.ndarray:
+    """``ControllerParams.tracking_time`` per sample (given, else sqrt(Ti Td), else 0.1 s)."""
+    if tracking_time_s is not None:
+        return np.broadcast_to(np.asarray(tracking_time_s, dtype=float), (n,))
+    ok = (kp > 0) & (ki > 0) & (kd > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tt = ((kp / ki) * (kd / kp)) ** 0.5
+    return np.where(ok, tt, 0.1)

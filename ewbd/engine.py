@@ -1,8 +1,11 @@
 """The closed-loop simulation engine: controller + sensors + plant over a profile.
 
 No wall clock and no I/O: this is the one engine the daemon's ``--fast`` mode, the
-report, tuning and replay reuse. It runs the daemon's own control cycle on the model
-backend and records the sampled signals.
+report, tuning and replay reuse. ``simulate`` runs the daemon's own control cycle on the
+model backend and records the sampled signals; ``simulate_batch`` steps N such loops at
+once as numpy arrays (sweeps, tuning), each sample with its own plant, sensor and
+controller keys, in the same order as ``simulate``: the plant advances with the
+previous command (none at tick 0), the sensors read it, the controller acts on the reading.
 """
 from __future__ import annotations
 
@@ -11,10 +14,16 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from ewbd.config import EwbdConfig
-from ewbd.controller import PID
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from ewbd.controller import PID, BatchPID
 from ewbd.drivers.model import ModelDriver
 from ewbd.loop.cycle import ControlCycle
 from ewbd.profiles import Profile
+from sim_backend.model import PlantValues
+from sim_backend.plant import BatchPlant
+from sim_backend.sensors import BatchSensors
 # the run length's bounds live with the programme, below the daemon that checks them too
 # (MAX_RUN_S and MAX_SIMULATE_TICKS stay importable from here, as before)
 from ewbd.programmes import MAX_RUN_S, MAX_SIMULATE_TICKS, checked_ticks  # noqa: F401
@@ -74,3 +83,78 @@ def simulate(config: EwbdConfig, profile: Profile, duration_s: float | None = No
     data["encoder_counts"] = data["encoder_counts"].astype(np.int64)
     data["saturated"] = data["saturated"].astype(bool)
     return SimResult(rate_hz=config.loop.rate_hz, **data)
+
+
+#: the signals the step metrics need (``simulate_batch`` records these unless told otherwise)
+METRIC_SIGNALS = ("force_n", "current_a", "voltage_cmd_v", "omega_m_radps", "saturated")
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """N closed loops over one profile: ``t_s`` and ``setpoint_n`` (T,) shared, each recorded
+    signal of ``SimResult`` (N, T), row i the sample i."""
+
+    rate_hz: float
+    t_s: np.ndarray
+    setpoint_n: np.ndarray
+    signals: dict[str, np.ndarray]
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        try:
+            return self.signals[name]
+        except KeyError:
+            raise AttributeError(f"BatchResult has no signal {name!r} (not recorded)") from None
+
+
+def simulate_batch(config: EwbdConfig, profile: Profile, n: int, *, plant: Mapping[str, Any] | None = None,
+                   controller: Mapping[str, Any] | None = None, sensors: Mapping[str, Any] | None = None,
+                   duration_s: float | None = None, signals: Sequence[str] = METRIC_SIGNALS) -> BatchResult:
+    """``simulate`` for N samples of ``config`` at once: ``plant``/``controller``/``sensors`` map a
+    key of that section to N values (or one, for all). Sample i equals ``simulate`` of the config
+    with those keys set to their i-th values, within rounding (tests/test_engine_batch.py)."""
+    bad = sorted(set(signals) - set(_SIGNALS) - {"setpoint_n"})
+    if bad:
+        raise KeyError(f"no signal {bad[0]!r} (signals: {', '.join(_SIGNALS)})")
+    duration = profile.duration_s if duration_s is None else duration_s
+    ticks = checked_ticks(duration, config.loop.rate_hz,
+                          f"profile {profile.name}" if duration_s is None else "duration", in_memory=True)
+    dt = config.dt_s
+    bplant = BatchPlant(PlantValues(config.plant, plant or {}, n), dt)
+    bsens = BatchSensors(config.sensors, sensors or {}, n, ticks)
+    pid = BatchPID(config.controller, controller or {}, n, dt)
+    t = np.arange(ticks) * dt
+    r = np.array([profile.value(k * dt) for k in range(ticks)], dtype=float)
+    keep = [s for s in _SIGNALS[2:] if s in signals]  # t_s and setpoint_n: shared, below
+    out = {s: np.empty((ticks, n), dtype=bool if s == "saturated" else np.int64 if s == "encoder_counts"
+                       else float) for s in keep}
+    record = _recorder(out, bplant, pid)
+    u = None
+    for k in range(ticks):
+        force = bplant.force_n if u is None else bplant.step(u)
+        current, force_m = bsens.read(k, bplant.x[4], force)
+        u = pid.update(float(r[k]), force_m)
+        record(k, current, force_m, bsens)
+    return BatchResult(config.loop.rate_hz, t, r, {s: a.T for s, a in out.items()})
+
+
+def _recorder(out: dict[str, np.ndarray], plant: BatchPlant, pid: BatchPID):
+    """The per-tick write of the recorded signals into their (T, N) arrays, each from its source
+    as ``simulate`` takes it (the reading, the controller, the true state)."""
+    state_rows = {"x_w_m": 0, "v_w_mps": 1, "omega_m_radps": 3, "i_m_a": 4}
+    pid_terms = ("voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated")
+    encoder = [name for name in ("encoder_counts", "encoder_angle_rad") if name in out]
+
+    def record(k: int, current: np.ndarray, force_m: np.ndarray, sensors: BatchSensors) -> None:
+        x = plant.x
+        theta = x[2] - plant.theta_rest_rad
+        reading = {"force_n": force_m, "current_a": current, "clamp_force_n": plant.force_n, "theta_m_rad": theta}
+        if encoder:
+            reading["encoder_counts"], reading["encoder_angle_rad"] = sensors.encoder(theta)
+        for name, column in out.items():
+            if name in state_rows:
+                column[k] = x[state_rows[name]]
+            elif name in pid_terms:
+                column[k] = getattr(pid, name)
+            else:
+                column[k] = reading[name]
+    return record

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sim_backend.model import continuous_model, zoh
+from sim_backend.model import PlantValues, continuous_model, zoh, zoh_stack
 from sim_backend.params import PlantParams
 from sim_backend.table import piecewise_linear
 
@@ -151,3 +151,49 @@ class Plant:
     def discrete_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """Ad, Bd of the contact model at the current mu (for tests and reports)."""
         return np.array(self._contact.ad).reshape(5, 5), np.array(self._contact.bd).reshape(5, 1)
+
+
+class BatchPlant:
+    """N plants stepped together, each with its own parameters (``PlantValues``): the batched
+    engine's ``Plant``. The same matrices (``continuous_model`` and ``zoh_stack`` of each
+    sample), the same air gap and force rule; the state is (5, N), a row per state, and each
+    row is summed in the scalar step's order (Ad x left to right, then Bd u)."""
+
+    def __init__(self, values: PlantValues, dt_s: float):
+        if not dt_s > 0:
+            raise ValueError(f"plant step dt_s must be > 0, got {dt_s!r}")
+        self.values = values
+        self.n = values.n
+        self._gap = bool(values.air_gap_enabled[0])
+        t = np.array([math.tan(math.radians(a)) for a in values.alpha_deg])
+        self._k_force = values.caliper_stiffness_n_per_m * t
+        self._contact = self._matrices(values, dt_s, True)
+        self._free = self._matrices(values, dt_s, False) if self._gap else None
+        x_w = -values.air_gap_m / t if self._gap else np.zeros(self.n)
+        a3_a4 = values.lead_m * values.n_a / (2 * math.pi) * np.array([math.cos(b) for b in values.beta_rad])
+        self.x = np.array([x_w, np.zeros(self.n), x_w / a3_a4, np.zeros(self.n), np.zeros(self.n)])
+        self.theta_rest_rad = self.x[2].copy() if self._gap else np.zeros(self.n)
+        self.force_n = self._force_at(self.x[0])
+
+    @staticmethod
+    def _matrices(values: PlantValues, dt_s: float, in_contact: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Ad as (5, 5, N) and Bd as (5, N): the sample axis last, so a row of the step is a vector op."""
+        model = continuous_model(values, in_contact=in_contact)
+        ad, bd = zoh_stack(model.A, model.B, dt_s)
+        return np.ascontiguousarray(ad.transpose(1, 2, 0)), np.ascontiguousarray(bd[:, :, 0].T)
+
+    def _force_at(self, x_w_m: np.ndarray) -> np.ndarray:
+        f = self._k_force * x_w_m
+        return np.maximum(f, 0.0) if self._gap else f
+
+    def step(self, voltage_v: np.ndarray) -> np.ndarray:
+        """Apply each sample's voltage for one period; the clamping forces at the end of it."""
+        ad, bd = self._contact
+        x = self.x
+        if self._free is not None:
+            on = x[0] >= 0.0
+            ad = np.where(on, ad, self._free[0])
+            bd = np.where(on, bd, self._free[1])
+        x = self.x = (ad * x).sum(axis=1) + bd * voltage_v
+        f = self.force_n = self._force_at(x[0])
+        return f
