@@ -262,7 +262,7 @@ class TuningParams(BaseModel):
     bounds: TuningBounds
     generations: int = Field(ge=1, description="differential evolution: generations ...")
     population: int = Field(ge=5, description="... and candidates per generation")
-    local_evaluations: int = Field(ge=0, description="Nelder-Mead refinement of the best (0: none)")
+    local_evaluations: int = Field(ge=0, description="candidates of the local refinement of the best, 20 a round (0: none)")
     seed: int
     workers: int | None = Field(ge=1, description="processes; null: one per CPU")
 

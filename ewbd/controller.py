@@ -182,6 +182,7 @@ class BatchPID:
         self._clamping = aw == "clamping"
         tt = _tracking_time(kp, ki, kd, overrides.get("tracking_time_s", base.tracking_time_s), n)
         self._kt = np.where(aw == "back_calculation", dt_s / tt, 0.0)
+        self._any_aw = bool(np.any(aw != "none"))
         zeros = np.zeros(n)
         self._e_prev, self._dx_prev = zeros, zeros
         self.p_term_v = self.i_term_v = self.d_term_v = self.voltage_cmd_v = zeros
@@ -198,11 +199,12 @@ class BatchPID:
         u_sat = np.minimum(np.maximum(u, self._umin), self._umax)
         sat = u_sat != u
         self.p_term_v, self.d_term_v = p, d
-        # back-calculation where configured (kt 0 elsewhere: i + 0 * (u_sat - u) is i); conditional
-        # integration holds the integral where it would push further into the limit
-        i_aw = i + self._kt * (u_sat - u)
-        hold = sat & self._clamping & (((u > u_sat) & (i > i_prev)) | ((u < u_sat) & (i < i_prev)))
-        self.i_term_v = np.where(hold, i_prev, i_aw)
+        if self._any_aw and sat.any():  # (most ticks saturate nowhere: the branches then change nothing)
+            # back-calculation where configured (kt 0 elsewhere: i + 0 * (u_sat - u) is i); conditional
+            # integration holds the integral where it would push further into the limit
+            hold = sat & self._clamping & (((u > u_sat) & (i > i_prev)) | ((u < u_sat) & (i < i_prev)))
+            i = np.where(hold, i_prev, i + self._kt * (u_sat - u))
+        self.i_term_v = i
         self._e_prev, self._dx_prev = e, dx
         self.voltage_cmd_v, self.saturated = u_sat, sat
         return u_sat

@@ -139,22 +139,21 @@ def simulate_batch(config: EwbdConfig, profile: Profile, n: int, *, plant: Mappi
 
 def _recorder(out: dict[str, np.ndarray], plant: BatchPlant, pid: BatchPID):
     """The per-tick write of the recorded signals into their (T, N) arrays, each from its source
-    as ``simulate`` takes it (the reading, the controller, the true state)."""
+    as ``simulate`` takes it (the reading, the controller, the true state): one small function
+    per signal, chosen once."""
     state_rows = {"x_w_m": 0, "v_w_mps": 1, "omega_m_radps": 3, "i_m_a": 4}
-    pid_terms = ("voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated")
-    encoder = [name for name in ("encoder_counts", "encoder_angle_rad") if name in out]
+    sources = {"force_n": lambda r: r[1], "current_a": lambda r: r[0], "clamp_force_n": lambda r: plant.force_n,
+               "theta_m_rad": lambda r: plant.x[2] - plant.theta_rest_rad,
+               "encoder_counts": lambda r: r[2].encoder(plant.x[2] - plant.theta_rest_rad)[0],
+               "encoder_angle_rad": lambda r: r[2].encoder(plant.x[2] - plant.theta_rest_rad)[1]}
+    for name, row in state_rows.items():
+        sources[name] = lambda r, row=row: plant.x[row]
+    for name in ("voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated"):
+        sources[name] = lambda r, name=name: getattr(pid, name)
+    writes = [(out[name], sources[name]) for name in out]
 
     def record(k: int, current: np.ndarray, force_m: np.ndarray, sensors: BatchSensors) -> None:
-        x = plant.x
-        theta = x[2] - plant.theta_rest_rad
-        reading = {"force_n": force_m, "current_a": current, "clamp_force_n": plant.force_n, "theta_m_rad": theta}
-        if encoder:
-            reading["encoder_counts"], reading["encoder_angle_rad"] = sensors.encoder(theta)
-        for name, column in out.items():
-            if name in state_rows:
-                column[k] = x[state_rows[name]]
-            elif name in pid_terms:
-                column[k] = getattr(pid, name)
-            else:
-                column[k] = reading[name]
+        reading = (current, force_m, sensors)
+        for column, source in writes:
+            column[k] = source(reading)
     return record

@@ -151,7 +151,7 @@ tuning:                          # `ewbd tune` and `ewbd robustness` (README: Co
     setpoint_weight: [0.0, 1.5]
   generations: 40                # differential evolution: generations ...
   population: 40                 # ... and candidates per generation
-  local_evaluations: 150         # Nelder-Mead refinement of the best (0: none)
+  local_evaluations: 800         # candidates of the local refinement of the best, 20 a round (0: none)
   seed: 1
   workers: null                  # processes; null: one per CPU
 

@@ -1,7 +1,8 @@
 """``ewbd tune``: constrained, optimization-based controller tuning on the simulation engine.
 
-Every candidate controller is judged as the daemon would run it: ``ewbd.engine.simulate``
-(the daemon's own ControlCycle on the model backend, at the configured loop rate) on the
+Every candidate controller is judged as the daemon would run it: ``ewbd.engine.simulate_batch``
+(the daemon's cycle on the model backend, N loops at once; equal to ``simulate`` sample by
+sample, tests/test_engine_batch.py) at the configured loop rate on the
 full-demand step, the step metrics of ``ewbd.metrics``, and the margins and closed-loop
 poles of the sampled loop (``ewbd.tools.robustness``: ZOH plant x the discrete controller the
 PID class computes). One scenario is one (geometry, mu); with several, the tuning is
@@ -12,17 +13,17 @@ Method choices, and why:
 - Global search: scipy's differential evolution. The step metrics are piecewise-smooth
   at best (rise and settling times jump when a sample crosses a band edge, the limit
   switches on and off), so gradient methods stall; DE needs only values, is seeded
-  (reproducible) and evaluates a whole generation at once, which is what makes the
-  parallel evaluation cheap (one task per scenario and chunk of the generation, so the
-  inter-process traffic is a few arrays per generation, not one message per simulation).
+  (reproducible) and evaluates a whole generation at once: one batch of the batched engine
+  (candidates x scenarios), whose cost per tick is nearly flat in its size.
   The configured controller is one member of the first generation: the result is never
   worse than what you start from (in the scalar below).
 - Constraints: a feasibility rule folded into one scalar (Deb 2000): a feasible candidate
   scores its objective (small); an infeasible one scores PENALTY plus the sum of its
   normalized violations (each violation divided by its target), so any feasible candidate
   beats any infeasible one and infeasible ones are ranked by how far they miss.
-- Local refinement: Nelder-Mead from the best, on the same scalar (derivative-free, for the
-  same reason as above); bounded effort (``tuning.local_evaluations``).
+- Local refinement: a (1+lambda) evolution strategy from the best, on the same scalar, a round of
+  20 candidates as one batch (derivative-free, for the same reason as above; Nelder-Mead's one
+  candidate at a time wasted the batch); bounded effort (``tuning.local_evaluations``).
 - Search space: kp, ki, kd, tf in log10 (they span decades); the setpoint weight linear.
   Structure ``pid`` tunes the four gains and keeps setpoint weight, derivative placement
   and anti-windup as configured; ``2dof`` also tunes the setpoint weight b and puts the
@@ -120,32 +121,39 @@ def rounded(values: dict[str, float | str], digits: int = SIGNIFICANT_DIGITS) ->
 
 
 class Evaluator:
-    """The scenarios' configs and sampled plants, built once (in each worker process)."""
+    """The scenarios' configs and sampled plants, built once (in each worker process); a batch of
+    candidates is judged at every scenario at once: the linear analysis per candidate, the step
+    responses of all that pass it in one ``simulate_batch``."""
 
     def __init__(self, config: EwbdConfig, scenarios: list[Scenario]):
         from ewbd.tools.robustness import SampledPlant, scenario_config, tuning_step
         self.config = config
         self.tuning = config.tuning
+        self.scenarios = scenarios
         self.profile = tuning_step(config.tuning)
         self.configs = [scenario_config(config, s.geometry, s.mu) for s in scenarios]
         self.plants = [SampledPlant(c.plant, c.dt_s) for c in self.configs]
 
-    def evaluate(self, si: int, params: ControllerParams, gate: bool = False) -> np.ndarray:
-        """The metric vector. ``gate``: skip the simulation when the margins already fail (the search's
-        shortcut: such a candidate is infeasible whatever its step response; its time-domain entries
-        stay NaN, which the violation function counts as missed)."""
-        from ewbd.engine import simulate
-        from ewbd.metrics import metrics_of_result
-        cfg = self.configs[si].model_copy(update={"controller": params})
-        dt = cfg.dt_s
-        coeffs = PID(params, dt).coefficients()
+    def evaluate(self, candidates: list[ControllerParams], gate: bool = False) -> np.ndarray:
+        """(candidates, scenarios, metrics). ``gate``: skip the simulation when the margins already fail
+        (the search's shortcut: such a candidate is infeasible whatever its step response; its
+        time-domain entries stay NaN, which the violation function counts as missed)."""
+        out = np.full((len(candidates), len(self.scenarios), len(METRICS)), np.inf)
+        pairs = [(k, si) for k, params in enumerate(candidates) for si in range(len(self.scenarios))
+                 if self._linear(params, si, out[k, si], gate)]
+        if pairs:
+            self._responses(candidates, pairs, out)
+        return out
+
+    def _linear(self, params: ControllerParams, si: int, out: np.ndarray, gate: bool) -> bool:
+        """Spectral radius and margins into ``out``; whether the step response is to be simulated."""
         plant = self.plants[si]
-        out = np.full(len(METRICS), np.inf)
+        coeffs = PID(params, self.configs[si].dt_s).coefficients()
         radius = float(np.max(np.abs(plant.closed_loop_poles(coeffs))))
         out[_M["spectral_radius"]] = radius
         if not radius < 1.0:  # unstable: nothing else to measure (and the simulation would diverge)
             out[_M["gain_margin_db"]] = out[_M["phase_margin_deg"]] = out[_M["delay_margin_s"]] = -np.inf
-            return out
+            return False
         mg = plant.margins(coeffs)
         out[_M["gain_margin_db"]] = mg.gain_margin_db
         out[_M["phase_margin_deg"]] = mg.phase_margin_deg
@@ -153,30 +161,53 @@ class Evaluator:
         out[_M["gain_crossover_radps"]] = np.nan if mg.gain_crossover_radps is None else mg.gain_crossover_radps
         if gate and (mg.gain_margin_db < self.tuning.min_gain_margin_db
                      or mg.phase_margin_deg < self.tuning.min_phase_margin_deg):
-            for name in ("overshoot_pct", "rise_time_s", "settling_time_s", "sse_pct", "peak_voltage_v",
-                         "time_at_limit_s", "peak_current_a", "itae", "iae"):
-                out[_M[name]] = np.nan
-            return out
+            out[[_M[name] for name in TIME_DOMAIN]] = np.nan
+            return False
+        return True
+
+    def _responses(self, candidates: list[ControllerParams], pairs: list[tuple[int, int]], out: np.ndarray) -> None:
+        """The step response of each (candidate, scenario) pair, all in one batch, measured into ``out``."""
+        from ewbd.engine import simulate_batch
+        from ewbd.metrics import step_metrics_batch, time_at_limit_batch, tracking_integrals_batch
+        cfg = self.configs[0]
+        plant = {"mu": np.array([self.scenarios[si].mu for _, si in pairs]),
+                 "geometry": np.array([self.scenarios[si].geometry for _, si in pairs], dtype=object)}
+        controller = _varying_keys(cfg.controller, [candidates[k] for k, _ in pairs])
         with np.errstate(all="ignore"):
-            res = simulate(cfg, self.profile)
-            steps = [s for s in metrics_of_result(res) if s.direction == "apply"]
-        if not steps or not np.all(np.isfinite(res.force_n)):
-            return out
-        s = steps[0]
+            res = simulate_batch(cfg, self.profile, len(pairs), plant=plant, controller=controller)
+            steps = [s for s in step_metrics_batch(res.t_s, res.setpoint_n, res.force_n, res.voltage_cmd_v,
+                                                    res.current_a, res.omega_m_radps, res.saturated)
+                     if s.direction == "apply"]
+        if not steps:
+            return
+        s, dt = steps[0], cfg.dt_s
         size = s.to_n - s.from_n
-        out[_M["overshoot_pct"]] = s.overshoot_pct
-        out[_M["rise_time_s"]] = np.inf if s.rise_time_s is None else s.rise_time_s
-        out[_M["settling_time_s"]] = np.inf if s.settling_time_s is None else s.settling_time_s
-        out[_M["sse_pct"]] = abs(s.steady_state_error_n) / abs(size) * 100.0
-        out[_M["peak_voltage_v"]] = s.peak_voltage_v
-        out[_M["peak_current_a"]] = s.peak_current_a
-        out[_M["time_at_limit_s"]] = float(np.count_nonzero(res.saturated)) * dt
-        after = res.t_s >= s.t_step_s - 1e-12
-        t = res.t_s[after] - s.t_step_s
-        e = np.abs(res.setpoint_n[after] - res.force_n[after]) / abs(size)
-        out[_M["itae"]] = float(np.sum(t * e) * dt)   # s^2 (error normalized by the step)
-        out[_M["iae"]] = float(np.sum(e) * dt)         # s
-        return out
+        itae, iae = tracking_integrals_batch(res.t_s, res.setpoint_n, res.force_n, s.t_step_s, size, dt)
+        columns = {"overshoot_pct": s.overshoot_pct,
+                   "rise_time_s": np.where(np.isnan(s.rise_time_s), np.inf, s.rise_time_s),
+                   "settling_time_s": np.where(np.isnan(s.settling_time_s), np.inf, s.settling_time_s),
+                   "sse_pct": np.abs(s.steady_state_error_n) / abs(size) * 100.0,
+                   "peak_voltage_v": s.peak_voltage_v, "peak_current_a": s.peak_current_a,
+                   "time_at_limit_s": time_at_limit_batch(res.saturated, dt), "itae": itae, "iae": iae}
+        finite = np.isfinite(res.force_n).all(axis=1)
+        for j, (k, si) in enumerate(pairs):
+            if finite[j]:  # a response that diverged keeps its time-domain entries missed (inf)
+                for name, col in columns.items():
+                    out[k, si, _M[name]] = col[j]
+
+
+TIME_DOMAIN = ("overshoot_pct", "rise_time_s", "settling_time_s", "sse_pct", "peak_voltage_v", "time_at_limit_s",
+               "peak_current_a", "itae", "iae")
+
+
+def _varying_keys(base: ControllerParams, controllers: list[ControllerParams]) -> dict[str, np.ndarray]:
+    """The controller keys that differ from ``base`` in any of ``controllers``, as per-sample arrays."""
+    out = {}
+    for name in type(base).model_fields:
+        values = [getattr(c, name) for c in controllers]
+        if any(v != getattr(base, name) for v in values):
+            out[name] = np.array(values, dtype=object if isinstance(values[0], str) or None in values else float)
+    return out
 
 
 _EVALUATOR: Evaluator | None = None
@@ -187,10 +218,10 @@ def _init_worker(config: EwbdConfig, scenarios: list[Scenario]) -> None:
     _EVALUATOR = Evaluator(config, scenarios)
 
 
-def _evaluate_chunk(si: int, structure: str, xs: np.ndarray, gate: bool) -> np.ndarray:
+def _evaluate_chunk(structure: str, xs: np.ndarray, gate: bool) -> np.ndarray:
     ev = _EVALUATOR
     base = ev.config.controller
-    return np.array([ev.evaluate(si, base.updated(decode(x, structure)), gate) for x in xs])
+    return ev.evaluate([base.updated(decode(x, structure)) for x in xs], gate)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -244,38 +275,39 @@ def scalar(m: np.ndarray, tuning: TuningParams, objective: str) -> float:
 # the search
 
 
+#: a batch is split over the worker processes only when each gets at least this many simulations:
+#: below it the batched engine's cost per tick is fixed overhead, which a split does not share
+#: (the default tuning's generations of ~126 took 2.2x longer on 2 processes than on one)
+MIN_SAMPLES_PER_WORKER = 512
+
+
 class _Pool:
-    """Scenario-parallel evaluation of a batch of candidates (in-process with one worker)."""
+    """Evaluation of a batch of candidates: in this process, or split over ``workers`` processes
+    (started at the first batch large enough to share, see ``MIN_SAMPLES_PER_WORKER``)."""
 
     def __init__(self, config: EwbdConfig, scenarios: list[Scenario], workers: int):
+        self.config, self.scenarios = config, scenarios
         self.n = len(scenarios)
         self.workers = workers
         self.evaluations = 0   # candidate x scenario
         self.simulations = 0   # of those, simulated (the rest failed stability or margins first)
-        if workers > 1:
-            self.ex = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
-                                          initargs=(config, scenarios))
-        else:
-            self.ex = None
-            _init_worker(config, scenarios)
+        self.ex: ProcessPoolExecutor | None = None
+        _init_worker(config, scenarios)
 
     def metrics(self, structure: str, xs: np.ndarray, gate: bool = True) -> np.ndarray:
-        """(candidates, scenarios, metrics) for the candidates in rows of xs."""
+        """(candidates, scenarios, metrics) for the candidates in rows of xs: one batch, or a share of
+        the candidates (at every scenario) per worker."""
         xs = np.atleast_2d(xs)
         self.evaluations += len(xs) * self.n
-        out = np.empty((len(xs), self.n, len(METRICS)))
-        if self.ex is None:
-            for si in range(self.n):
-                out[:, si] = _evaluate_chunk(si, structure, xs, gate)
-            self.simulations += int(np.sum(np.isfinite(out[..., _M["overshoot_pct"]])))
-            return out
-        # split each scenario's batch so that every worker has work even with fewer scenarios than workers
-        parts = max(1, min(len(xs), math.ceil(2 * self.workers / self.n)))
-        chunks = np.array_split(np.arange(len(xs)), parts)
-        futs = [(si, idx, self.ex.submit(_evaluate_chunk, si, structure, xs[idx], gate))
-                for si in range(self.n) for idx in chunks if len(idx)]
-        for si, idx, f in futs:
-            out[idx, si] = f.result()
+        if self.workers < 2 or len(xs) * self.n < MIN_SAMPLES_PER_WORKER * self.workers:
+            out = _evaluate_chunk(structure, xs, gate)
+        else:
+            if self.ex is None:
+                self.ex = ProcessPoolExecutor(max_workers=self.workers, initializer=_init_worker,
+                                              initargs=(self.config, self.scenarios))
+            parts = np.array_split(np.arange(len(xs)), self.workers)
+            futs = [self.ex.submit(_evaluate_chunk, structure, xs[idx], gate) for idx in parts]
+            out = np.concatenate([f.result() for f in futs])
         self.simulations += int(np.sum(np.isfinite(out[..., _M["overshoot_pct"]])))
         return out
 
@@ -356,26 +388,33 @@ class _Search:
         return de.x if de.fun <= self.best_f else self.best_x
 
     def refine(self, x_best: np.ndarray) -> np.ndarray:
-        """Nelder-Mead on the continuous coordinates (the choices stay as the global search left them)."""
-        from scipy.optimize import minimize
+        """A (1+lambda) evolution strategy from the best, on the continuous coordinates (the choices stay
+        as the global search left them): each round draws ``REFINE_BATCH`` candidates around x, normal
+        with sigma a share of each coordinate's range, and scores them as one batch; the best
+        replaces x if it improves (sigma x1.5), else sigma x0.6. Rounds, not single evaluations,
+        are sequential: the batched engine scores a round in about the time of one candidate, and
+        random directions follow a constraint boundary that axis moves stall on. Seeded
+        (``tuning.seed``); budget ``tuning.local_evaluations`` (candidates)."""
         if self.bar is not None:
             self.bar.set_description("ewbd tune (refining)")
-        cont = ~self.integral
-
-        def full(xc: np.ndarray) -> np.ndarray:
-            x = x_best.copy()
-            x[cont] = np.clip(xc, self.lo[cont], self.hi[cont])
-            return x
-
-        def f1(xc: np.ndarray) -> float:
-            return float(self.batch(full(xc)[None])[0])
-        start = x_best[cont]
-        loc = minimize(f1, start, method="Nelder-Mead",
-                       options={"maxfev": self.tun.local_evaluations, "xatol": 1e-4, "fatol": 1e-6,
-                                "initial_simplex": _simplex(start, self.lo[cont], self.hi[cont])})
+        rng = np.random.default_rng([self.tun.seed, 1])
+        cont = np.flatnonzero(~self.integral)
+        lo, hi = self.lo[cont], self.hi[cont]
+        sigma = REFINE_START_SIGMA
+        x, f = x_best.copy(), float(self.batch(x_best[None])[0])
+        for _ in range(max(0, self.tun.local_evaluations - 1) // REFINE_BATCH):
+            cands = np.repeat(x[None], REFINE_BATCH, axis=0)
+            cands[:, cont] = np.clip(x[cont] + sigma * (hi - lo) * rng.standard_normal((REFINE_BATCH, len(cont))),
+                                     lo, hi)
+            fs = self.batch(cands)
+            j = int(np.argmin(fs))
+            if fs[j] < f:
+                x, f, sigma = cands[j], float(fs[j]), sigma * 1.5
+            else:
+                sigma *= 0.6
         if self.bar is not None:
             self.bar.update(1)
-        return full(loc.x) if loc.fun < f1(start) else x_best
+        return x
 
     def round_for_config(self, base: ControllerParams, x_best: np.ndarray) -> tuple[ControllerParams, np.ndarray]:
         """The controller for the config file and its metrics. The optimum sits on a constraint
@@ -410,11 +449,11 @@ def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = 
             x_best = search.refine(x_best)
         tuned, tuned_m = search.round_for_config(config.controller, x_best)
         evaluations, simulations = search.pool.evaluations, search.pool.simulations
+        processes = workers if search.pool.ex is not None else 1  # the pool starts only for batches worth sharing
     finally:
         search.close()
     elapsed = time.perf_counter() - t_start
-    ev = Evaluator(config, scenarios)
-    base_m = np.array([ev.evaluate(i, config.controller) for i in range(len(scenarios))])
+    base_m = Evaluator(config, scenarios).evaluate([config.controller])[0]
     gains = {k: getattr(tuned, k) for k in GAIN_KEYS}
     viol = violations(tuned_m, tun)
     return {
@@ -431,19 +470,12 @@ def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = 
         + [_row(s, "configured", base_m[i]) for i, s in enumerate(scenarios)],
         "worst": {"tuned": _worst(tuned_m), "configured": _worst(base_m)},
         "rate_hz": config.loop.rate_hz, "step_force_n": tun.step_force_n,
-        "evaluations": evaluations, "simulations": simulations, "workers": workers, "elapsed_s": elapsed,
+        "evaluations": evaluations, "simulations": simulations, "workers": processes, "elapsed_s": elapsed,
     }
 
 
-def _simplex(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """A starting simplex of 5 % of each range around x (inside the bounds)."""
-    pts = [x]
-    for i in range(len(x)):
-        p = x.copy()
-        d = 0.05 * (hi[i] - lo[i])
-        p[i] = x[i] + d if x[i] + d <= hi[i] else x[i] - d
-        pts.append(p)
-    return np.array(pts)
+REFINE_BATCH = 20          # candidates per round of the local refinement
+REFINE_START_SIGMA = 0.05  # its first step, a share of each coordinate's search range
 
 
 def _finite(v: float) -> float | None:
