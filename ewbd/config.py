@@ -262,7 +262,10 @@ class TuningParams(BaseModel):
     bounds: TuningBounds
     generations: int = Field(ge=1, description="differential evolution: generations ...")
     population: int = Field(ge=5, description="... and candidates per generation")
-    local_evaluations: int = Field(ge=0, description="candidates of the local refinement of the best, 20 a round (0: none)")
+    local_evaluations: int = Field(ge=0, description="candidates of the local refinement of the best (0: none)")
+    local_method: Literal["evolution", "nelder_mead"] = Field(
+        description="the local refinement: a (1+20) evolution strategy, 20 candidates a batch (fast on the "
+                    "batched engine), or Nelder-Mead, one at a time (slower; finer on a single scenario)")
     seed: int
     workers: int | None = Field(ge=1, description="processes; null: one per CPU")
 

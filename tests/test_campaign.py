@@ -125,7 +125,7 @@ def test_the_shipped_plan_loads_and_expands_to_its_six_cases():
     assert [c.key for c in cases] == [f"{g}[mu={mu}]" for g in ("reference", "robust") for mu in ("0.35", "0.4", "0.45")]
     assert all(c.profile.name == "programme" for c in cases)
     robust = cases[3]
-    assert "controller.kp=0.00086435" in robust.overrides and robust.config.controller.kp == 0.00086435
+    assert "controller.kp=0.0008754" in robust.overrides and robust.config.controller.kp == 0.0008754
     assert cases[0].config.controller.kp == 2.89e-4 and cases[2].config.plant.mu == 0.45
     lim = cases[0].limits.apply
     assert (lim.overshoot_pct.maximum, lim.overshoot_pct.marginal_maximum) == (5.5, 5.0)

@@ -97,7 +97,7 @@ def test_campaign_through_the_service(tmp_path):
     rec = record_of(tmp_path / "out")
     assert rec["options"]["mode"] == f"socket {Path(sock).resolve()}"
     assert [c["outcome"] for c in rec["cases"]] == ["PASS", "PASS", "PASS"], [c.get("reason") for c in rec["cases"]]
-    robust_kp = 0.00086435
+    robust_kp = 0.0008754
     kps = []
     for c in rec["cases"]:
         service_file = Path(c["details"]["service_log"])

@@ -133,7 +133,7 @@ RUNS = {
     "default step": ([], "step:10217@0.1"),
     "small step": ([], "step:1000"),
     "programme": ([], "programme"),
-    "programme, robust gains at mu 0.45": (["plant.mu=0.45", "controller.kp=0.00086435", "controller.ki=0.0024529",
+    "programme, the robust gains of before ea497df at mu 0.45": (["plant.mu=0.45", "controller.kp=0.00086435", "controller.ki=0.0024529",
                                             "controller.kd=7.0934e-05", "controller.tf=0.0038843",
                                             "controller.setpoint_weight=0.64938"], "programme"),
     "releases to a lower level and to zero": ([], RELEASE_TABLE),

@@ -8,7 +8,7 @@ Tolerances: the run's metrics equal the tuner's table to 1e-6 relative (same eng
 cycle: anything else is a bug); margins to 1e-3 relative / 0.05 deg (grid interpolation).
 
 The suite runs a small tuning (one mu, few generations: seconds). The full robust tuning
-(mu 0.35, 0.40, 0.45, ~1.5-2 min on two loaded cores) is not rerun here: its checked-in result
+(mu 0.35, 0.40, 0.45, ~15 s on two loaded cores) is not rerun here: its checked-in result
 (docs/tuning/robust-mu-0.35-0.45.json, from the command in the README) is verified by running
 its gains through `ewbd run --fast` at each mu; EWBD_TUNE_FULL=1 reruns the tuning itself.
 """
@@ -135,7 +135,7 @@ def test_checked_in_robust_tuning_meets_the_issue_targets(tmp_path):
 
 
 @pytest.mark.skipif(os.environ.get("EWBD_TUNE_FULL") != "1" and os.environ.get("CI") != "true",
-                    reason="the full robust tuning (~1 min, run in CI): CI=true or EWBD_TUNE_FULL=1")
+                    reason="the full robust tuning (~20 s, run in CI): CI=true or EWBD_TUNE_FULL=1")
 def test_full_robust_tuning_reproduces_the_checked_in_result(tmp_path):
     r = _ewbd("tune", "--json", timeout=600)
     assert r.returncode == 0, r.stderr
@@ -230,3 +230,16 @@ def test_bad_output_paths_are_refused_before_the_work(args, tmp_path):
     assert cp.returncode == 2 and len(lines) == 1, cp.stderr
     assert ("unknown extension" in lines[0]) or ("does not exist" in lines[0])
     assert list(tmp_path.iterdir()) == []
+
+
+SCHEDULE = ROOT / "docs" / "tuning" / "schedule-mu-0.35-0.45.yaml"
+
+
+def test_nelder_mead_refinement_reproduces_the_shipped_schedule_set():
+    """The schedule's sets come from the Nelder-Mead refinement (``tuning.local_method``), as its header
+    says: the mu 0.425 set again, exactly (seeded, the batched engine bit for bit the scalar one)."""
+    r = _ewbd("tune", "--mu", "0.425", "--json", "--set", "tuning.local_method=nelder_mead",
+              "--set", "tuning.local_evaluations=150")
+    assert r.returncode == 0, r.stderr
+    [shipped] = [s["controller"] for s in yaml.safe_load(SCHEDULE.read_text())["scheduling"]["sets"] if s["mu"] == 0.425]
+    assert json.loads(r.stdout)["gains"] == shipped

@@ -142,7 +142,7 @@ tuning:                          # `ewbd tune` and `ewbd robustness` (README: Co
   max_voltage_v: 12.0            # |command| for the full step; limiting is allowed (its time is reported)
   max_time_at_limit_s: null      # null: any time at the limit is allowed
   min_gain_margin_db: 6.0        # on the sampled loop (ZOH plant x discrete controller)
-  min_phase_margin_deg: 30.0     # 45 is out of reach with rise <= 0.2 s over mu 0.35..0.45 (best found: 38)
+  min_phase_margin_deg: 30.0     # 45 is out of reach with rise <= 0.2 s over mu 0.35..0.45 (README)
   bounds:                        # search ranges [min, max]; kp ki kd tf on a log scale
     kp: [1.0e-5, 3.0e-3]
     ki: [1.0e-5, 2.0e-2]
@@ -151,7 +151,8 @@ tuning:                          # `ewbd tune` and `ewbd robustness` (README: Co
     setpoint_weight: [0.0, 1.5]
   generations: 40                # differential evolution: generations ...
   population: 40                 # ... and candidates per generation
-  local_evaluations: 800         # candidates of the local refinement of the best, 20 a round (0: none)
+  local_evaluations: 800         # candidates of the local refinement of the best (0: none)
+  local_method: evolution        # evolution: (1+20) rounds, each one batch | nelder_mead: one at a time (README)
   seed: 1
   workers: null                  # processes; null: one per CPU
 

@@ -242,13 +242,17 @@ def pole_summary(poles: np.ndarray, dt_s: float, plant_poles: np.ndarray | None 
 # ewbd robustness
 
 
-def scenario_config(config: EwbdConfig, geometry: str, mu: float) -> EwbdConfig:
-    """The config at one (geometry, mu), validated through the one schema (self-locking refused there)."""
+def scenario_config(config: EwbdConfig, geometry: str, mu: float, extra: dict[str, float] | None = None) -> EwbdConfig:
+    """The config at one (geometry, mu) and more ``section.key`` values, validated through the one
+    schema (self-locking refused there)."""
     from ewbd.config import build_config
     data = config.model_dump()
     data["plant"]["geometry"] = geometry
     data["plant"]["mu"] = float(mu)
     data["plant"]["mu_table"] = None
+    for key, value in (extra or {}).items():
+        section, name = key.split(".", 1)
+        data[section][name] = float(value)
     return build_config(data, f"mu {mu:g} ({geometry})")
 
 
@@ -345,6 +349,8 @@ def cmd_robustness(args) -> int:
     config, _ = load_config(args.config, args.overrides)
     if args.plot:  # a bad plot path before the work, not after it
         check_plot_path(args.plot)
+    if args.monte_carlo is not None:
+        return cmd_monte_carlo(args, config)
     mus = config.tuning.robustness_mu if args.mu is None else args.mu
     geometries = args.geometry or ["optimized", "normal"]
     rep = robustness(config, list(mus), list(geometries))
@@ -360,5 +366,36 @@ def add_parser(subparsers) -> None:
     add_config_arguments(p)
     p.add_argument("--mu", type=float, nargs="*", metavar="X", help="friction values (default: tuning.robustness_mu)")
     p.add_argument("--geometry", nargs="+", choices=("optimized", "normal"), help="default: both")
+    mc = p.add_argument_group("Monte Carlo over production tolerances (README: Monte Carlo robustness)")
+    mc.add_argument("--monte-carlo", type=int, metavar="N", help="N samples of the tolerances on the batched engine")
+    mc.add_argument("--tolerance", action="append", default=[], metavar="KEY=SPEC",
+                    help="e.g. plant.motor_resistance_ohm=±10%%, plant.mu=uniform:0.35,0.45, "
+                         "plant.caliper_stiffness_n_per_m=normal:3%% (repeat)")
+    mc.add_argument("--seed", type=int, default=1, help="sample i is drawn from the stream (seed, i) (default 1)")
+    mc.add_argument("--workers", type=int, metavar="W", help="processes (default: tuning.workers, else one per CPU)")
+    mc.add_argument("--dask", metavar="WHERE", help="'local' (a LocalCluster of --workers) or tcp://HOST:PORT")
+    mc.add_argument("--chunk", type=int, metavar="S", help="samples per task (default 1000)")
     add_output_arguments(p, json=None, plot=None)
     p.set_defaults(func=cmd_robustness)
+
+
+def cmd_monte_carlo(args, config: EwbdConfig) -> int:
+    """``--monte-carlo N``: the tolerances checked before any sample runs."""
+    import os
+    import sys
+    from ewbd.errors import ConfigError
+    from ewbd.tools import montecarlo
+    from ewbd.tools.tolerances import sweep_tolerances
+    n = args.monte_carlo
+    tolerances = sweep_tolerances("--monte-carlo", n, args.tolerance, config, args.mu is not None or bool(args.geometry))
+    if args.chunk is not None and args.chunk < 1:
+        raise ConfigError(f"--chunk {args.chunk}: needs at least 1 sample")
+    workers = args.workers or config.tuning.workers or os.cpu_count() or 1
+    rep, samples = montecarlo.monte_carlo(config, tuning_step(config.tuning), tolerances, n, args.seed,
+                                          workers=workers, dask=args.dask,
+                                          progress=sys.stderr.isatty() and not args.json,
+                                          chunk_samples=args.chunk or montecarlo.CHUNK_SAMPLES)
+    if args.plot:
+        montecarlo.plot_monte_carlo(rep, samples, args.plot)
+    print(json.dumps(rep, indent=2) if args.json else montecarlo.format_monte_carlo(rep))
+    return 0

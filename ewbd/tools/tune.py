@@ -21,9 +21,11 @@ Method choices, and why:
   scores its objective (small); an infeasible one scores PENALTY plus the sum of its
   normalized violations (each violation divided by its target), so any feasible candidate
   beats any infeasible one and infeasible ones are ranked by how far they miss.
-- Local refinement: a (1+lambda) evolution strategy from the best, on the same scalar, a round of
-  20 candidates as one batch (derivative-free, for the same reason as above; Nelder-Mead's one
-  candidate at a time wasted the batch); bounded effort (``tuning.local_evaluations``).
+- Local refinement (``tuning.local_method``): a (1+lambda) evolution strategy from the best, on the
+  same scalar, a round of 20 candidates as one batch (derivative-free, for the same reason as
+  above); or Nelder-Mead, one candidate at a time: several times slower on the batched engine, and
+  finer on a single scenario (the shipped schedule's sets); bounded effort
+  (``tuning.local_evaluations``).
 - Search space: kp, ki, kd, tf in log10 (they span decades); the setpoint weight linear.
   Structure ``pid`` tunes the four gains and keeps setpoint weight, derivative placement
   and anti-windup as configured; ``2dof`` also tunes the setpoint weight b and puts the
@@ -54,9 +56,10 @@ from ewbd.config import EwbdConfig, TuningParams
 from ewbd.controller import PID, ControllerParams
 from ewbd.errors import ConfigError, TuningInfeasible
 from ewbd.tools.outputs import add_output_arguments, check_write_path, write_text
+from ewbd.tools.tune_score import (METRIC_INDEX, METRICS, PENALTY, objective_value, passing, scalar, violations,
+                                   yield_scalar)
 from ewbd.tools.plotting import check_plot_path, finish_figure
 
-PENALTY = 1.0e3
 SIGNIFICANT_DIGITS = 4
 ROUNDING_DIGITS = (4, 5, 6, 8, 17)  # 17: the float itself
 LOG_KEYS = ("kp", "ki", "kd", "tf")
@@ -65,21 +68,18 @@ CHOICES = {"derivative_on": ("measurement", "error"), "anti_windup": ("none", "c
 STRUCTURES = {"pid": LOG_KEYS, "2dof": LOG_KEYS + ("setpoint_weight", "derivative_on", "anti_windup")}
 GAIN_KEYS = ("kp", "ki", "kd", "tf", "setpoint_weight", "derivative_on", "anti_windup")
 
-# metric vector of one candidate at one scenario
-METRICS = ("overshoot_pct", "rise_time_s", "settling_time_s", "sse_pct", "peak_voltage_v", "time_at_limit_s",
-           "peak_current_a", "gain_margin_db", "phase_margin_deg", "delay_margin_s", "spectral_radius",
-           "itae", "iae", "gain_crossover_radps")
-_M = {name: i for i, name in enumerate(METRICS)}
+_M = METRIC_INDEX
 
 
 @dataclass(frozen=True)
 class Scenario:
     geometry: str
     mu: float
+    extra: tuple[tuple[str, float], ...] = ()   # more plant/sensor keys ("plant.motor_resistance_ohm", value)
 
     @property
     def label(self) -> str:
-        return f"{self.geometry} mu {self.mu:g}"
+        return f"{self.geometry} mu {self.mu:g}" + "".join(f", {k} {v:.6g}" for k, v in self.extra)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -131,7 +131,7 @@ class Evaluator:
         self.tuning = config.tuning
         self.scenarios = scenarios
         self.profile = tuning_step(config.tuning)
-        self.configs = [scenario_config(config, s.geometry, s.mu) for s in scenarios]
+        self.configs = [scenario_config(config, s.geometry, s.mu, dict(s.extra)) for s in scenarios]
         self.plants = [SampledPlant(c.plant, c.dt_s) for c in self.configs]
 
     def evaluate(self, candidates: list[ControllerParams], gate: bool = False) -> np.ndarray:
@@ -170,11 +170,16 @@ class Evaluator:
         from ewbd.engine import simulate_batch
         from ewbd.metrics import step_metrics_batch, time_at_limit_batch, tracking_integrals_batch
         cfg = self.configs[0]
-        plant = {"mu": np.array([self.scenarios[si].mu for _, si in pairs]),
-                 "geometry": np.array([self.scenarios[si].geometry for _, si in pairs], dtype=object)}
+        sections: dict[str, dict[str, np.ndarray]] = {
+            "plant": {"mu": np.array([self.scenarios[si].mu for _, si in pairs]),
+                      "geometry": np.array([self.scenarios[si].geometry for _, si in pairs], dtype=object)},
+            "sensors": {}}
+        for key, _ in self.scenarios[0].extra:  # the sampled keys (every sample has the same)
+            section, name = key.split(".", 1)
+            sections[section][name] = np.array([dict(self.scenarios[si].extra)[key] for _, si in pairs])
         controller = _varying_keys(cfg.controller, [candidates[k] for k, _ in pairs])
         with np.errstate(all="ignore"):
-            res = simulate_batch(cfg, self.profile, len(pairs), plant=plant, controller=controller)
+            res = simulate_batch(cfg, self.profile, len(pairs), controller=controller, **sections)
             steps = [s for s in step_metrics_batch(res.t_s, res.setpoint_n, res.force_n, res.voltage_cmd_v,
                                                     res.current_a, res.omega_m_radps, res.saturated)
                      if s.direction == "apply"]
@@ -222,53 +227,6 @@ def _evaluate_chunk(structure: str, xs: np.ndarray, gate: bool) -> np.ndarray:
     ev = _EVALUATOR
     base = ev.config.controller
     return ev.evaluate([base.updated(decode(x, structure)) for x in xs], gate)
-
-
-# ---------------------------------------------------------------------------------------------
-# objective and constraints over the scenario set
-
-
-def violations(m: np.ndarray, tuning: TuningParams) -> dict[str, float]:
-    """Normalized violation of each constraint, worst case over the scenarios (m: scenarios x metrics)."""
-    def worst(name):
-        return float(np.max(m[:, _M[name]]))
-
-    def least(name):
-        return float(np.min(m[:, _M[name]]))
-
-    def over(value, limit):
-        if math.isnan(value):
-            return 10.0
-        return 0.0 if value <= limit else min(10.0, (value - limit) / max(abs(limit), 1e-9))
-
-    def under(value, limit):
-        if math.isnan(value):
-            return 10.0
-        return 0.0 if value >= limit else min(10.0, (limit - value) / max(abs(limit), 1.0))
-
-    v = {"stable": 0.0 if worst("spectral_radius") < 1.0 else 10.0,
-         "overshoot": over(worst("overshoot_pct"), tuning.max_overshoot_pct),
-         "rise": over(worst("rise_time_s"), tuning.max_rise_time_s),
-         "sse": over(worst("sse_pct"), tuning.max_steady_state_error_pct),
-         "voltage": over(worst("peak_voltage_v"), tuning.max_voltage_v),
-         "gain_margin": under(least("gain_margin_db"), tuning.min_gain_margin_db),
-         "phase_margin": under(least("phase_margin_deg"), tuning.min_phase_margin_deg)}
-    if tuning.max_settling_time_s is not None:
-        v["settling"] = over(worst("settling_time_s"), tuning.max_settling_time_s)
-    if tuning.max_time_at_limit_s is not None:
-        v["time_at_limit"] = over(worst("time_at_limit_s"), tuning.max_time_at_limit_s)
-    return v
-
-
-def objective_value(m: np.ndarray, tuning: TuningParams, objective: str) -> float:
-    col = {"itae": "itae", "iae": "iae", "settling": "settling_time_s"}[objective]
-    val = float(np.max(m[:, _M[col]]))
-    return val if math.isfinite(val) else PENALTY / 2
-
-
-def scalar(m: np.ndarray, tuning: TuningParams, objective: str) -> float:
-    total = sum(violations(m, tuning).values())
-    return objective_value(m, tuning, objective) if total == 0.0 else PENALTY + total
 
 
 # ---------------------------------------------------------------------------------------------
@@ -349,8 +307,9 @@ class _Search:
     evaluators, keeping the best candidate any batch has scored (the explicit state of the run)."""
 
     def __init__(self, config: EwbdConfig, scenarios: list[Scenario], objective: str, structure: str,
-                 workers: int, progress: bool):
+                 workers: int, progress: bool, score=None):
         self.tun = config.tuning
+        self.score = scalar if score is None else score  # (metrics of one candidate, tuning, objective) -> float
         self.objective, self.structure = objective, structure
         self.bounds = search_bounds(self.tun, structure)
         self.lo = np.array([b[0] for b in self.bounds])
@@ -366,7 +325,7 @@ class _Search:
     def batch(self, xs: np.ndarray) -> np.ndarray:
         """The scalar of each candidate (rows of ``xs``); the best seen so far is kept."""
         m = self.pool.metrics(self.structure, xs)
-        f = np.array([scalar(mi, self.tun, self.objective) for mi in m])
+        f = np.array([self.score(mi, self.tun, self.objective) for mi in m])
         j = int(np.argmin(f))
         if f[j] < self.best_f:
             self.best_f, self.best_x = float(f[j]), np.array(xs[j])
@@ -388,6 +347,34 @@ class _Search:
         return de.x if de.fun <= self.best_f else self.best_x
 
     def refine(self, x_best: np.ndarray) -> np.ndarray:
+        """The local refinement of ``tuning.local_method`` from the best; the choices stay as the global
+        search left them."""
+        if self.bar is not None:
+            self.bar.set_description("ewbd tune (refining)")
+        x = self.evolve(x_best) if self.tun.local_method == "evolution" else self.nelder_mead(x_best)
+        if self.bar is not None:
+            self.bar.update(1)
+        return x
+
+    def nelder_mead(self, x_best: np.ndarray) -> np.ndarray:
+        """Nelder-Mead on the continuous coordinates, one candidate at a time (``local_evaluations`` of them)."""
+        from scipy.optimize import minimize
+        cont = ~self.integral
+
+        def full(xc: np.ndarray) -> np.ndarray:
+            x = x_best.copy()
+            x[cont] = np.clip(xc, self.lo[cont], self.hi[cont])
+            return x
+
+        def f1(xc: np.ndarray) -> float:
+            return float(self.batch(full(xc)[None])[0])
+        start = x_best[cont]
+        loc = minimize(f1, start, method="Nelder-Mead",
+                       options={"maxfev": self.tun.local_evaluations, "xatol": 1e-4, "fatol": 1e-6,
+                                "initial_simplex": _simplex(start, self.lo[cont], self.hi[cont])})
+        return full(loc.x) if loc.fun < f1(start) else x_best
+
+    def evolve(self, x_best: np.ndarray) -> np.ndarray:
         """A (1+lambda) evolution strategy from the best, on the continuous coordinates (the choices stay
         as the global search left them): each round draws ``REFINE_BATCH`` candidates around x, normal
         with sigma a share of each coordinate's range, and scores them as one batch; the best
@@ -395,8 +382,6 @@ class _Search:
         are sequential: the batched engine scores a round in about the time of one candidate, and
         random directions follow a constraint boundary that axis moves stall on. Seeded
         (``tuning.seed``); budget ``tuning.local_evaluations`` (candidates)."""
-        if self.bar is not None:
-            self.bar.set_description("ewbd tune (refining)")
         rng = np.random.default_rng([self.tun.seed, 1])
         cont = np.flatnonzero(~self.integral)
         lo, hi = self.lo[cont], self.hi[cont]
@@ -412,8 +397,6 @@ class _Search:
                 x, f, sigma = cands[j], float(fs[j]), sigma * 1.5
             else:
                 sigma *= 0.6
-        if self.bar is not None:
-            self.bar.update(1)
         return x
 
     def round_for_config(self, base: ControllerParams, x_best: np.ndarray) -> tuple[ControllerParams, np.ndarray]:
@@ -422,7 +405,8 @@ class _Search:
         for digits in ROUNDING_DIGITS:
             tuned = base.updated(rounded(decode(x_best, self.structure), digits))
             tuned_m = self.pool.metrics(self.structure, encode(tuned, self.structure)[None], gate=False)[0]
-            if sum(violations(tuned_m, self.tun).values()) == 0.0:
+            if (sum(violations(tuned_m, self.tun).values()) == 0.0 if self.score is scalar
+                    else self.score(tuned_m, self.tun, self.objective) <= self.best_f):  # yield: no worse
                 break
             if digits == ROUNDING_DIGITS[0] and self.best_f >= PENALTY:  # infeasible anyway: report 4 digits
                 break
@@ -435,14 +419,16 @@ class _Search:
 
 
 def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = None, structure: str | None = None,
-         progress: bool = False) -> dict:
-    """Search, refine, round; then evaluate the tuned and the configured controller at every scenario."""
+         progress: bool = False, for_yield: bool = False) -> dict:
+    """Search, refine, round; then evaluate the tuned and the configured controller at every scenario.
+    ``for_yield``: the scenarios are samples of production tolerances (``ewbd.tools.tune_yield``) and the
+    score is the share of them that meets every constraint, then the objective."""
     tun = config.tuning
     objective = objective or tun.objective
     structure = structure or tun.structure
     workers = tun.workers or os.cpu_count() or 1
     t_start = time.perf_counter()
-    search = _Search(config, scenarios, objective, structure, workers, progress)
+    search = _Search(config, scenarios, objective, structure, workers, progress, yield_scalar if for_yield else None)
     try:
         x_best = search.global_search()
         if tun.local_evaluations:
@@ -471,7 +457,24 @@ def tune(config: EwbdConfig, scenarios: list[Scenario], objective: str | None = 
         "worst": {"tuned": _worst(tuned_m), "configured": _worst(base_m)},
         "rate_hz": config.loop.rate_hz, "step_force_n": tun.step_force_n,
         "evaluations": evaluations, "simulations": simulations, "workers": processes, "elapsed_s": elapsed,
+        **({"yield": _yields(tuned_m, base_m, tun)} if for_yield else {}),
     }
+
+
+def _yields(tuned_m: np.ndarray, base_m: np.ndarray, tun: TuningParams) -> dict:
+    return {"samples": int(tuned_m.shape[0]), "tuned": float(np.mean(passing(tuned_m, tun))),
+            "configured": float(np.mean(passing(base_m, tun)))}
+
+
+def _simplex(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """A starting simplex of 5 % of each range around x (inside the bounds)."""
+    pts = [x]
+    for i in range(len(x)):
+        p = x.copy()
+        d = 0.05 * (hi[i] - lo[i])
+        p[i] = x[i] + d if x[i] + d <= hi[i] else x[i] - d
+        pts.append(p)
+    return np.array(pts)
 
 
 REFINE_BATCH = 20          # candidates per round of the local refinement
@@ -483,7 +486,7 @@ def _finite(v: float) -> float | None:
 
 
 def _row(s: Scenario, which: str, m: np.ndarray) -> dict:
-    return {"controller": which, "geometry": s.geometry, "mu": s.mu,
+    return {"controller": which, "geometry": s.geometry, "mu": s.mu, **dict(s.extra),
             **{name: _finite(m[i]) for i, name in enumerate(METRICS)}}
 
 
@@ -512,9 +515,13 @@ def _yaml_value(v) -> str:
 
 
 def config_snippet(result: dict) -> str:
-    lines = [f"# ewbd tune: {result['structure']}, objective {result['objective']}, worst case over "
-             + ", ".join(sorted({f"{r['geometry']} mu {r['mu']:g}" for r in result['table']})),
-             "controller:"]
+    if "yield" in result:
+        y = result["yield"]
+        over = (f"yield {y['tuned'] * 100:.1f} % over {y['samples']} samples (seed {y['seed']}) of "
+                + ", ".join(y["tolerances"]))
+    else:
+        over = "worst case over " + ", ".join(sorted({f"{r['geometry']} mu {r['mu']:g}" for r in result['table']}))
+    lines = [f"# ewbd tune: {result['structure']}, objective {result['objective']}, {over}", "controller:"]
     lines += [f"  {k}: {_yaml_value(v)}" for k, v in result["gains"].items()]
     return "\n".join(lines) + "\n"
 
@@ -548,11 +555,18 @@ def format_result(result: dict) -> str:
     ov = result["objective_value"]
     lines = [config_snippet(result).rstrip(), "",
              f"step {result['step_force_n']:g} N at {result['rate_hz']:g} Hz; {tgt}", TABLE_HEAD]
-    lines += [format_row(r) for r in result["table"]]
+    if "yield" in result:
+        lines.append(f"({len(result['table']) // 2} samples per controller: rows in --json)")
+    else:
+        lines += [format_row(r) for r in result["table"]]
     wt, wc = result["worst"]["tuned"], result["worst"]["configured"]
     for name, w in (("worst tuned", wt), ("worst conf.", wc)):
         lines.append(format_row({"controller": name.split()[1], "geometry": "worst", "mu": float("nan"), **w})
                      .replace("  nan", "    -", 1))
+    if "yield" in result:
+        y = result["yield"]
+        lines.append(f"yield over {y['samples']} samples ({y['drawn']} drawn, {y['self_locking']} self-lock and are left "
+                     f"out): tuned {y['tuned'] * 100:.1f} %, configured {y['configured'] * 100:.1f} %")
     lines.append(f"objective {result['objective']} (worst case): tuned {ov['tuned']:.5g}, configured "
                  f"{ov['configured']:.5g}; constraints met: tuned {'yes' if result['feasible']['tuned'] else 'NO'}, "
                  f"configured {'yes' if result['feasible']['configured'] else 'no'}")
@@ -624,6 +638,8 @@ def cmd_tune(args) -> int:
     if args.structure:
         extra.append(f"tuning.structure={args.structure}")
     config, _ = load_config(args.config, list(args.overrides) + extra)
+    if args.robust_monte_carlo is not None:
+        return _cmd_tune_for_yield(args, config)
     scenarios = scenarios_of(config, args.mu, args.geometry)
     if args.write:  # bad output paths before the search, not after it
         check_write_path(args.write, args.force)
@@ -640,6 +656,30 @@ def cmd_tune(args) -> int:
     return 0
 
 
+def _cmd_tune_for_yield(args, config: EwbdConfig) -> int:
+    """``--robust-monte-carlo N``: the scenarios are N samples of the tolerances; the yield is reported,
+    not refused when below 100 %."""
+    from ewbd.tools.tolerances import plant_samples, sweep_tolerances
+    n = args.robust_monte_carlo
+    tolerances = sweep_tolerances("--robust-monte-carlo", n, args.tolerance, config,
+                                  args.mu is not None or bool(args.geometry))
+    samples, locked = plant_samples(config, tolerances, n, args.seed)
+    if not samples:
+        raise ConfigError(f"--robust-monte-carlo: every one of the {n} samples self-locks (mu >= tan alpha)")
+    if args.write:
+        check_write_path(args.write, args.force)
+    if args.plot:
+        raise ConfigError("--robust-monte-carlo has no --plot: plot the tuned gains with "
+                          "`ewbd robustness --monte-carlo N --plot F.png --config SNIPPET`")
+    scenarios = [Scenario(config.plant.geometry, mu, extra) for mu, extra in samples]
+    result = tune(config, scenarios, progress=sys.stderr.isatty() and not args.json, for_yield=True)
+    result["yield"].update(drawn=n, self_locking=locked, seed=args.seed, tolerances=list(args.tolerance))
+    if args.write:
+        write_text(args.write, config_snippet(result), args.force)
+    print(json.dumps(result, indent=2) if args.json else format_result(result))
+    return 0
+
+
 def add_parsers(subparsers) -> None:
     """Register ``tune`` and ``robustness`` on the ``ewbd`` command line."""
     from ewbd.tools import robustness
@@ -651,6 +691,12 @@ def add_parsers(subparsers) -> None:
                    help="geometries in the set (default: tuning.geometries, else plant.geometry)")
     p.add_argument("--objective", choices=("itae", "iae", "settling"), help="default: tuning.objective")
     p.add_argument("--structure", choices=tuple(STRUCTURES), help="default: tuning.structure")
+    y = p.add_argument_group("tuning for yield over production tolerances (README: Monte Carlo robustness)")
+    y.add_argument("--robust-monte-carlo", type=int, metavar="N",
+                   help="the scenarios are N samples of the --tolerance values; maximize the share meeting every constraint")
+    y.add_argument("--tolerance", action="append", default=[], metavar="KEY=SPEC",
+                   help="as `ewbd robustness --tolerance` (repeat)")
+    y.add_argument("--seed", type=int, default=1, help="sample i from the stream (seed, i) (default 1)")
     add_output_arguments(p, write="save the controller: snippet (refuses to overwrite)",
                          plot="step responses, tuned vs configured",
                          json='one JSON object: {"gains": ..., "table": [...], ...}')
