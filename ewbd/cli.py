@@ -123,6 +123,9 @@ def _live_view(args) -> tuple[str, int] | None:
 def cmd_run(args, early: EarlySignals | None = None) -> int:
     from datetime import datetime, timezone
 
+    if args.log != "none":  # the writer's interpreter and imports overlap ours from here on (unused if refused)
+        from ewbd.mcaplog import start_ahead
+        start_ahead()
     from ewbd import daemon
     from ewbd.errors import NeverArmed, RunFaulted
     from ewbd.programmes import parse_programme
@@ -344,9 +347,10 @@ def _add_simulate_parser(sub) -> None:
     p.set_defaults(func=cmd_simulate)
 
 
-#: the subcommands cli.py declares itself, in the order --help lists them
-BUILT_IN_PARSERS = (_add_design_parser, _add_run_parser, _add_serve_parser, _add_report_parser, _add_protocol_parser,
-                    add_firmware_sim_parser, _add_simulate_parser)
+#: the subcommands cli.py declares itself, by name, in the order --help lists them
+BUILT_IN_PARSERS = {"design": _add_design_parser, "run": _add_run_parser, "serve": _add_serve_parser,
+                    "report": _add_report_parser, "protocol": _add_protocol_parser,
+                    "firmware-sim": add_firmware_sim_parser, "simulate": _add_simulate_parser}
 
 
 #: subcommands whose modules take long to import (scipy, python-control, pydantic: most of a
@@ -358,11 +362,14 @@ LAZY_COMMANDS = {"tune": "ewbd.tools.tune", "robustness": "ewbd.tools.tune", "id
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    """The parser; with ``command``, the lazy subcommands other than that one are left out."""
+    """The parser; with ``command``, the lazy subcommands other than that one are left out, and so
+    are the other built-in ones when it is one of them (their --config/--set import the config
+    schema: `ewbd report` has no use for pydantic)."""
     parser = OneLineParser(prog="ewbd", description="Electronic wedge brake rig controller daemon")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add_parser in BUILT_IN_PARSERS:
-        add_parser(sub)
+    for name, add_parser in BUILT_IN_PARSERS.items():
+        if command not in BUILT_IN_PARSERS or name == command:
+            add_parser(sub)
     import importlib
     for module in dict.fromkeys(LAZY_COMMANDS.values()):  # their add_parsers(sub), only when needed
         if command is None or LAZY_COMMANDS.get(command) == module:

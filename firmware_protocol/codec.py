@@ -38,8 +38,8 @@ import cantools
 from .e2e import COUNTER_MODULUS, CounterChecker, e2e_crc
 from .errors import (CrcError, LengthError, ProtocolDefinitionError,
                      ProtocolEncodeError, UnknownFrameError)
+from .value_tables import DBC_PATH
 
-DBC_PATH = Path(__file__).with_name("ewb.dbc")
 CRC_SUFFIX = "_CRC"
 COUNTER_SUFFIX = "_Counter"
 FAULT_MARKER = "_Flt_"

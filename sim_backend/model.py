@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from sim_backend.expm import expm
 from sim_backend.params import PlantParams
 
 STATE_NAMES = ("x_w_m", "v_w_mps", "theta_m_rad", "omega_m_radps", "i_m_a")
@@ -115,8 +116,6 @@ def zoh(model: ContinuousModel, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
 def zoh_stack(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """``zoh`` of stacked continuous matrices, (..., n, n) and (..., n, m): one discretization for
     the scalar plant and the batched engine (each matrix of a stack discretized as it is alone)."""
-    from scipy.linalg import expm
-
     n, m = b.shape[-2:]
     aug = np.zeros(a.shape[:-2] + (n + m, n + m))
     aug[..., :n, :n] = a

@@ -65,12 +65,15 @@ class _Normals:
     BLOCK = 4096
 
     def __init__(self, seed: int):
-        self._rng = np.random.default_rng(seed)
+        self._seed = seed
+        self._rng: np.random.Generator | None = None  # at the first draw: noise-free runs skip numpy.random's import
         self._block: list[float] = []
         self._k = 0
 
     def next(self) -> float:
         if self._k == len(self._block):
+            if self._rng is None:
+                self._rng = np.random.default_rng(self._seed)
             self._block = self._rng.standard_normal(self.BLOCK).tolist()
             self._k = 0
         self._k += 1
@@ -93,14 +96,17 @@ class BatchSensors:
         self._counts_per_rad, self._rad_per_count = cpr / _TWO_PI, _TWO_PI / cpr
         self._f_gain, self._f_off = value("load_cell_gain"), value("load_cell_offset_n")
         self._i_gain, self._i_off = value("current_gain"), value("current_offset_a")
+        self._f_neutral = bool(np.all(self._f_gain == 1.0) and np.all(self._f_off == 0.0))
+        self._i_neutral = bool(np.all(self._i_gain == 1.0) and np.all(self._i_off == 0.0))
         self._force_noise, self._current_noise = _batch_noise(
             value("load_cell_noise_std_n").astype(float), value("current_noise_std_a").astype(float),
             value("noise_seed"), ticks)
 
     def read(self, k: int, i_m_a: np.ndarray, clamp_force_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(current_a, force_n) of period ``k``: what the controller and the log read."""
-        force = self._f_gain * clamp_force_n + self._f_off
-        current = self._i_gain * i_m_a + self._i_off
+        """(current_a, force_n) of period ``k``: what the controller and the log read (a neutral gain and
+        offset, 1 and 0, skipped: 1 x + 0 is x)."""
+        force = clamp_force_n if self._f_neutral else self._f_gain * clamp_force_n + self._f_off
+        current = i_m_a if self._i_neutral else self._i_gain * i_m_a + self._i_off
         if self._force_noise is not None:
             force = force + self._force_noise[k]
         if self._current_noise is not None:

@@ -2,7 +2,8 @@
 
 The reference loop here is built from python-control alone: ``sample_system(ss(A, B, C, D), zoh)``
 for the plant and ``sample_system`` of Ki/s and Kd s/(Tf s + 1) (Tustin, as configured) plus Kp
-for the controller, in state space. Tolerances: plant frequency response 1e-9 relative;
+for the controller, in state space. Tolerances: the plant's ZOH matrices 1e-12 of their scale, its
+frequency response from the same matrices 1e-9 relative;
 gain margin 1e-3 relative (our crossings are interpolated on a log grid of ~1500 points,
 python-control's ``stability_margins`` refines its own); phase margin 0.05 deg; crossover
 frequencies 1e-3 relative; closed-loop poles 1e-7 absolute in z after matching (the screw
@@ -55,8 +56,15 @@ def test_plant_frequency_response_equals_python_control(geometry):
     config = _config(geometry, 0.40, "reference")
     ours = SampledPlant(config.plant, config.dt_s)
     _, plant = _python_control_loop(config)
+    # the discretization: the same ZOH matrices to 1e-12 of their scale (python-control's comes from
+    # scipy.linalg.expm, ours from sim_backend.expm; tests/test_expm.py holds both to a 50-digit reference)
+    assert np.max(np.abs(ours.ad - plant.A)) <= 1e-12 * np.max(np.abs(plant.A))
+    assert np.max(np.abs(ours.bd - plant.B)) <= 1e-12 * np.max(np.abs(plant.B))
+    # the frequency response, evaluated from the same matrices: 1e-9 (near the aliased screw mode the
+    # response's condition is ~1e8, so the matrices' last bits alone move it by ~1e-6 there)
+    ours.ad, ours.bd = np.asarray(plant.A), np.asarray(plant.B)
     ref = np.squeeze(plant(ours.z))
-    assert np.max(np.abs(ours.response - ref) / np.abs(ref)) < 1e-9
+    assert np.max(np.abs(ours.evaluate(ours.z) - ref) / np.abs(ref)) < 1e-9
 
 
 @pytest.mark.parametrize("controller", list(CONTROLLERS))

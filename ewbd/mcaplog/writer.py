@@ -161,7 +161,7 @@ class McapLogger(LogSink):
 
     def _writer_config(self, shm_path: str) -> dict:
         return {
-            "path": str(self.path),
+            "path": str(self.path.absolute()),  # a writer started ahead may have started in another directory
             "shm_path": shm_path,
             "shm_size": len(self._mm),
             "n_slots": self.n_slots,
