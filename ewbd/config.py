@@ -162,6 +162,17 @@ SETTABLE_KEYS = ("controller.kp", "controller.ki", "controller.kd", "controller.
                  "controller.tracking_time_s")
 
 
+def is_loopback_host(host: str) -> bool:
+    """``localhost`` or a loopback address (127.0.0.0/8, ::1), by its text: nothing is resolved."""
+    import ipaddress
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 class ServiceParams(BaseModel):
     """`ewbd serve`: control socket, request bounds, log rotation and retention."""
 
@@ -189,13 +200,38 @@ class ServiceParams(BaseModel):
     live_view: bool = Field(description="serve the log's channels over the Foxglove WebSocket protocol (ewbd/live.py)")
     live_host: str = Field(min_length=1, description="address the live view binds (loopback: the unit's drop-in)")
     live_port: int = Field(ge=0, le=65535, description="its TCP port (0: any free one)")
+    live_control: Literal["off", "safe", "full"] = Field(
+        description="Foxglove services and parameters on the live view (ewbd/service/console.py): off; safe "
+                    "(E-stop, disarm, status); full (also arm, reset, setpoint, run and the settable parameters)")
+    live_control_remote: bool = Field(description="with live_control on, allow live_host other than loopback "
+                                                  "(foxglove-sdk's server has no authentication)")
 
     @property
     def socket_mode_bits(self) -> int:
         return int(self.socket_mode, 8)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _off_is_a_word(cls, data: Any) -> Any:
+        """YAML 1.1 reads a bare ``off`` as false: ``live_control: off`` means the mode "off"."""
+        if isinstance(data, dict) and data.get("live_control") is False:
+            return {**data, "live_control": "off"}
+        return data
+
+    def _check_live_control(self) -> None:
+        if self.live_control == "off":
+            return
+        if not self.live_view:
+            raise ValueError(f"live_control {self.live_control} needs live_view: true (the live view serves the "
+                             "controls)")
+        if not self.live_control_remote and not is_loopback_host(self.live_host):
+            raise ValueError(f"live_control {self.live_control} with live_host {self.live_host}: the live view "
+                             "binds to loopback only (its server has no authentication: anyone who reaches the port "
+                             "can operate the brake); use SSH port forwarding, or set live_control_remote: true")
+
     @model_validator(mode="after")
     def _check(self) -> "ServiceParams":
+        self._check_live_control()
         if self.min_setpoint_n > self.max_setpoint_n:
             raise ValueError("min_setpoint_n must not exceed max_setpoint_n")
         if self.arm_wait_s >= self.request_timeout_s:

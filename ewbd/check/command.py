@@ -16,7 +16,7 @@ from ewbd.check.files import ConfigCheck, LogDirectoryCheck, LogSpaceCheck
 from ewbd.check.host import DmaLatencyCheck, GovernorCheck, Host, IsolationCheck, MemlockCheck, RtPriorityCheck
 from ewbd.check.iplink import IpCommand, LinkSource
 from ewbd.check.probes import Cyclictest, EwbdRun, LoopProbe, TimerLoop, WakeupProbe
-from ewbd.check.service import ControlSocketCheck, ServiceRunningCheck
+from ewbd.check.service import ControlSocketCheck, LiveControlCheck, ServiceRunningCheck
 from ewbd.check.timing import CyclictestCheck, RateCheck, TickCostCheck, WakeupCheck
 from ewbd.config import EwbdConfig, add_config_arguments
 from ewbd.errors import ConfigError
@@ -32,7 +32,8 @@ policy and priority (and cyclictest's, where installed); on socketcan / vcan the
 -details -statistics -json link: up, bitrate, error state and counters, txqueuelen) and the
 driver board (heartbeat, telemetry, fault bits); the real loop (`ewbd run`) on the backend for
 its tick cost; whether loop.rate_hz holds and with what margin; the log directory and its free
-space; the control socket's directory and group.
+space; the control socket's directory and group; with service.live_control on, a warning of
+what the live view's unauthenticated console lets anyone who reaches its port do.
 
 One line per check: ok / warn / fail, the measured value, the limit, the remedy. On a backend
 that drives hardware (socketcan) the loop runs disarmed: the check never moves the brake."""
@@ -94,6 +95,9 @@ def build_checks(config: EwbdConfig, *, backend: str, channel: str | None, secon
                LogDirectoryCheck(Path(config.logging.directory)),
                LogSpaceCheck(Path(config.logging.directory), config.service.log_keep_gb, figures),
                ControlSocketCheck(socket_path, config.service.socket_group)]
+    sv = config.service
+    if sv.live_view and sv.live_control != "off":  # (config refuses control without the live view)
+        checks.append(LiveControlCheck(sv.live_control, sv.live_host, sv.live_port))
     return checks
 
 

@@ -1,6 +1,7 @@
 """Checks of `ewbd serve`'s control socket (service.socket, service.socket_group): whether a service
 already answers on it (the bus checks must not run beside it) and whether `ewbd serve` could make
-it. A connect is the only thing done to the socket: nothing is sent, nothing created.
+it. A connect is the only thing done to the socket: nothing is sent, nothing created. And, with
+service.live_control on, what the live view's console exposes (a warning: read from the config).
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import socket
 from pathlib import Path
 
 from ewbd.check.base import Check, Result, Status
+from ewbd.config import is_loopback_host
 
 
 def _connects(path: str) -> tuple[bool, str | None]:
@@ -101,3 +103,29 @@ class ControlSocketCheck(Check):
             return Result(Status.FAIL, f"{d} is not writable by this user; {g_what}", limit,
                           "run as the service's user, or set service.socket in a writable directory")
         return Result(g_status, f"{d} writable; {g_what}", limit, g_remedy)
+
+
+class LiveControlCheck(Check):
+    """service.live_control safe or full: foxglove-sdk's WebSocket server has no authentication, so
+    the control socket's group does not decide who operates the brake: any process that reaches the
+    live view's port does. Always a warning (the operator decides); built only with control on."""
+
+    name = "service.live_control"
+
+    def __init__(self, mode: str, host: str, port: int):
+        self.mode, self.host, self.port = mode, host, port
+
+    def run(self) -> Result:
+        can = ("E-stop and disarm the brake" if self.mode == "safe"
+               else "operate the brake (arm, setpoints, profiles, the settable gains)")
+        where = ("loopback: every process on this PC" if is_loopback_host(self.host)
+                 else "beyond loopback (live_control_remote: true): every machine that reaches it")
+        value = (f"live_control {self.mode} on {self.host}:{self.port}, no authentication (foxglove-sdk's server): "
+                 f"any process that reaches the port can {can}, whatever service.socket_group allows; reachable "
+                 f"from {where}")
+        remedy = ("keep service.live_host on loopback and reach it from another machine by SSH port forwarding "
+                  f"(ssh -L {self.port}:127.0.0.1:{self.port} USER@BENCH-PC); live_control safe serves only "
+                  "E-stop, disarm and status; off serves none")
+        return Result(Status.WARN, value, "off, or only trusted processes can reach the port", remedy,
+                      figures={"mode": self.mode, "host": self.host, "port": self.port,
+                               "loopback": is_loopback_host(self.host)})

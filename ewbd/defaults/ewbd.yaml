@@ -119,6 +119,8 @@ service:                         # `ewbd serve` (systemd/ewbd.service), driven w
   live_view: false               # Foxglove live view (WebSocket); the unit needs systemd/ewbd.service.d/live-view.conf
   live_host: 127.0.0.1           # loopback only by default
   live_port: 8765
+  live_control: off              # off | safe (E-stop, disarm, status) | full: Foxglove services and parameters
+  live_control_remote: false     # with control on, live_host must be loopback unless this is true (no authentication)
 
 design:                          # the sizing step of reference section 4
   braking_force_n: 7152.0

@@ -16,7 +16,9 @@ and the request budget that protects the control loop:
   (it sends but never reads) is dropped;
 * all clients together get at most ``max_requests_per_s`` requests handled (a token
   bucket): a flood costs the loop thread a bounded share of the GIL; each client's lines
-  are handled in order, the clients take turns;
+  are handled in order, the clients take turns. The ``urgent`` commands (E-stop, disarm)
+  take from a bucket of their own, of the same size: a flood of other requests never
+  makes them wait;
 * a connection idle for ``client_timeout_s`` is closed; beyond ``max_clients`` a new
   connection gets one error line and is closed.
 
@@ -97,7 +99,7 @@ class ControlServer:
                  group: str | int | None = None, max_clients: int = 64, max_line_bytes: int = 65536,
                  client_timeout_s: float = 10.0, max_reply_backlog_bytes: int = 1 << 20,
                  max_requests_per_round: int = 32, max_requests_per_s: float = 20000.0,
-                 reply_timeout_s: float = 2.0):
+                 reply_timeout_s: float = 2.0, urgent: frozenset[str] = frozenset()):
         self.path = os.fspath(path)
         self.handler = handler
         self.mode = mode
@@ -108,7 +110,10 @@ class ControlServer:
         self.max_reply_backlog_bytes = max_reply_backlog_bytes
         self.max_requests_per_s = max_requests_per_s
         # bursts: a round's worth, or 10 ms of the rate
-        self._budget = _Budget(max_requests_per_s, max(float(max_requests_per_round), max_requests_per_s / 100))
+        burst = max(float(max_requests_per_round), max_requests_per_s / 100)
+        self._budget = _Budget(max_requests_per_s, burst)
+        self.urgent = urgent  # the "cmd"s that take from the urgent bucket
+        self._urgent_budget = _Budget(max_requests_per_s, burst)
         self.reply_timeout_s = reply_timeout_s
         self.stats = ServerStats()
         self._thread: threading.Thread | None = None
@@ -338,7 +343,9 @@ class ControlServer:
         if not isinstance(req, dict):
             self.stats.bad_requests += 1
             return _dumps({"ok": False, "error": f"request must be a JSON object, got {type(req).__name__}"})
-        await self._budget.take(self.stats)
+        cmd = req.get("cmd")
+        urgent = isinstance(cmd, str) and cmd in self.urgent  # (a list is no set member: it raises)
+        await (self._urgent_budget if urgent else self._budget).take(self.stats)
         self.stats.requests += 1
         rid = req.get("id")
         try:

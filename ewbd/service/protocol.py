@@ -1,8 +1,10 @@
 """The control protocol: one JSON object per line each way; validation as pure functions.
 
-Requests (``id`` is optional on every request and echoed in the reply)::
+Requests (``id`` is optional on every request and echoed in the reply; ``origin``, optional too,
+names who sent it, e.g. ``"foxglove client 3"``: the daemon's log event of the call names it)::
 
     {"cmd": "status"}
+    {"cmd": "parameters"}                                      # the controller's values and the settable bounds
     {"cmd": "arm"} / {"cmd": "disarm"} / {"cmd": "reset"} / {"cmd": "stop"} / {"cmd": "log_rotate"}
                                                                # arm: answered once armed or refused
                                                                # (it may wait for the arming gate)
@@ -24,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from typing import Literal, get_origin
 
@@ -33,11 +35,13 @@ from ewbd.errors import ProfileError
 from ewbd.profiles import (REFERENCE_FULL_FORCE_N, Profile, check_profile_forces, force_limit_error, parse_profile,
                            table_from_data)
 
-__all__ = ["COMMANDS", "Command", "Limits", "RequestError", "error_reply", "validate_request"]
+__all__ = ["COMMANDS", "Command", "Limits", "READS", "RequestError", "URGENT", "error_reply", "origin_of",
+           "validate_request"]
 
 PROTOCOL_VERSION = 1
 MAX_SPEC_CHARS = 64
 MAX_NAME_CHARS = 128
+MAX_ORIGIN_CHARS = 64
 
 
 class RequestError(ValueError):
@@ -64,6 +68,7 @@ class Command:
     profile: Profile | None = None  # run
     key: str | None = None  # set
     controller: Mapping[str, object] | None = None  # gains: controller key -> new value
+    origin: str | None = None  # who sent it (the request's "origin")
 
 
 # command -> allowed keys besides "cmd" and "id"
@@ -71,8 +76,12 @@ COMMANDS: dict[str, frozenset[str]] = {
     "status": frozenset(), "arm": frozenset(), "disarm": frozenset(), "reset": frozenset(),
     "stop": frozenset(), "log_rotate": frozenset(), "estop": frozenset(),
     "setpoint": frozenset({"value"}), "run": frozenset({"profile"}), "set": frozenset({"key", "value"}),
-    "gains": frozenset({"controller"}),
+    "gains": frozenset({"controller"}), "parameters": frozenset(),
 }
+#: never queued, never refused: a flag the loop reads every tick (the control server's urgent path)
+URGENT = frozenset({"estop", "disarm"})
+#: answered from what the daemon knows, changing nothing
+READS = frozenset({"status", "parameters"})
 _REQUIRED = {"setpoint": ("value",), "run": ("profile",), "set": ("key", "value"), "gains": ("controller",)}
 #: controller keys whose value is a choice (the schema checks it), not a number within bounds
 _CHOICE_KEYS = frozenset(k for k, f in ControllerParams.model_fields.items() if get_origin(f.annotation) is Literal)
@@ -168,8 +177,22 @@ def _gains(section: object, limits) -> dict[str, object]:
     return out
 
 
+def origin_of(req: object) -> str | None:
+    """The request's ``origin`` when it is well formed (printable text of 1..MAX_ORIGIN_CHARS), else None."""
+    origin = req.get("origin") if isinstance(req, dict) else None
+    if isinstance(origin, str) and 0 < len(origin) <= MAX_ORIGIN_CHARS and origin.isprintable():
+        return origin
+    return None
+
+
 def validate_request(req: dict, limits) -> Command:
     """The request as a ``Command``, or ``RequestError`` naming what is wrong. Pure: no side effects."""
+    cmd = _validate(req, limits)
+    origin = origin_of(req)
+    return cmd if origin is None else replace(cmd, origin=origin)
+
+
+def _validate(req: dict, limits) -> Command:
     if not isinstance(req, dict):
         raise RequestError(f"request: expected a JSON object, got {type(req).__name__}")
     cmd = req.get("cmd")
@@ -182,7 +205,10 @@ def validate_request(req: dict, limits) -> Command:
     rid = req.get("id")
     if rid is not None and (isinstance(rid, bool) or not isinstance(rid, (str, int)) or len(str(rid)) > 64):
         raise RequestError("id: expected a string or an integer (at most 64 characters)")
-    extra = set(req) - COMMANDS[cmd] - {"cmd", "id"}
+    origin = origin_of(req)
+    if "origin" in req and origin is None:
+        raise RequestError(f"origin: expected printable text of 1..{MAX_ORIGIN_CHARS} characters")
+    extra = set(req) - COMMANDS[cmd] - {"cmd", "id", "origin"}
     if extra:
         raise RequestError(f"{cmd}: unknown keys {sorted(str(k)[:40] for k in extra)}"
                            + (f" (allowed: {', '.join(sorted(COMMANDS[cmd]))})" if COMMANDS[cmd] else ""))

@@ -32,7 +32,7 @@ from ewbd.runtime import EarlySignals, make_runner, new_logger, open_backend, ru
 from ewbd.safety import LoopState
 from ewbd.service.control import ControlServer
 from ewbd.service.notify import LoopNotifier, Notifier
-from ewbd.service.protocol import RequestError, error_reply, validate_request
+from ewbd.service.protocol import READS, URGENT, RequestError, error_reply, origin_of, validate_request
 
 
 
@@ -203,6 +203,33 @@ class Service:
         return {"voltage_cmd_v": r.pid.voltage_cmd_v if armed else 0.0, "i_term_v": r.pid.i_term_v if armed else 0.0}
 
     def handle(self, req: dict) -> "dict | Future":
+        """The control server's handler: the reply, or the Future of it. A request that names its
+        origin (the live view's Foxglove clients) and changes something is logged with its answer."""
+        rep = self._handle(req)
+        origin, cmd = origin_of(req), req.get("cmd")
+        if origin is not None and not (isinstance(cmd, str) and cmd in READS):  # (a list is no set member)
+            self._log_call(origin, req, rep)
+        return rep
+
+    def _log_call(self, origin: str, req: dict, rep: "dict | Future") -> None:
+        """One ``control`` event naming the origin, the request and its answer, once the answer is
+        known (a deferred reply: from the thread that gives it, the loop's)."""
+        args = {k: v for k, v in req.items() if k not in ("cmd", "id", "origin")}
+        what = str(req.get("cmd"))[:40]
+        if args:
+            what += " " + json.dumps(args, separators=(",", ":"), default=str)[:200]
+
+        def log(answer: dict) -> None:
+            ok = answer.get("ok") is True
+            r = self.runner
+            r.event(r.clock.now(), INFO if ok else WARNING, "control",
+                    f"{origin}: {what}: " + ("ok" if ok else f"refused: {answer.get('error')}"))
+        if isinstance(rep, Future):
+            rep.add_done_callback(lambda done: log(done.result()))
+        else:
+            log(rep)
+
+    def _handle(self, req: dict) -> "dict | Future":
         try:
             cmd = validate_request(req, self.sv)
         except RequestError as exc:
@@ -216,6 +243,12 @@ class Service:
     # the commands answered here, in the control server's thread
     def _status(self, _cmd) -> dict:
         return self.status()
+
+    def _parameters(self, _cmd) -> dict:
+        """The controller's values in force (the loop swaps the whole set between ticks: one read
+        here sees one set) and the keys that may change, with their bounds."""
+        return {"ok": True, "controller": self.runner.pid.params.model_dump(),
+                "settable": {k: [float(lo), float(hi)] for k, (lo, hi) in self.sv.settable.items()}}
 
     def _estop(self, _cmd) -> Future:
         return self._loop_flag(self.runner.request_estop)
@@ -309,7 +342,8 @@ class Service:
 
     #: every command of ``COMMANDS`` (ewbd/service/protocol.py) is in exactly one of these tables
     #: (tests/test_serve.py): answered in the server's thread, or applied by the loop's
-    IN_SERVER = {"status": _status, "estop": _estop, "disarm": _disarm, "log_rotate": _log_rotate}
+    IN_SERVER = {"status": _status, "parameters": _parameters, "estop": _estop, "disarm": _disarm,
+                 "log_rotate": _log_rotate}
     IN_LOOP = {"arm": _arm, "reset": _reset, "setpoint": _setpoint, "run": _run, "stop": _stop,
                "set": _retune, "gains": _retune}
 
@@ -335,6 +369,24 @@ class Service:
             runner.event(now_s, level, "service", text)
             return {"ok": True}
         self.requests.put_nowait((log, lambda _r: None))
+
+    def _start_live_view(self):
+        """The live view (ewbd/live.py); with service.live_control, its console on the control
+        socket (a client of it like ewbctl: its replies within request_timeout_s, and kept from
+        the server's idle timeout)."""
+        sv = self.sv
+        if sv.live_control == "off":
+            return start_live_view(sv.live_host, sv.live_port, self.driver)
+        from ewbd.live import LiveControl, LiveView
+        control = LiveControl(sv.live_control, sv.socket, timeout_s=sv.request_timeout_s + 2.0,
+                              keepalive_s=sv.client_timeout_s / 3)
+        view = LiveView(sv.live_host, sv.live_port, with_plant=self.driver.plant_state() is not None,
+                        control=control).start()
+        can = "E-stop and disarm the brake" if sv.live_control == "safe" else "operate the brake"
+        print(f"ewbd: live view on {view.url}\newbd: live_control {sv.live_control}: any process that reaches "
+              f"{sv.live_host}:{view.port} can {can} (foxglove-sdk's server has no authentication)",
+              file=sys.stderr, flush=True)
+        return view
 
     # ------------------------------------------------------------------ supervisor
     def _describe(self) -> str:
@@ -372,10 +424,11 @@ class Service:
             # the socket first: a second instance or a bad socket path leaves no log file behind
             server = ControlServer(sv.socket, self.handle, mode=sv.socket_mode_bits, group=sv.socket_group,
                                    max_clients=sv.max_clients, client_timeout_s=sv.client_timeout_s,
-                                   max_requests_per_s=sv.max_requests_per_s, reply_timeout_s=sv.request_timeout_s)
+                                   max_requests_per_s=sv.max_requests_per_s, reply_timeout_s=sv.request_timeout_s,
+                                   urgent=URGENT)
             server.start()
             if sv.live_view:  # before the first file: every writer hands its ticks to the same server
-                self.view = start_live_view(sv.live_host, sv.live_port, self.driver)
+                self.view = self._start_live_view()
             try:
                 self.log_dir.mkdir(parents=True, exist_ok=True)
             except OSError as exc:

@@ -9,7 +9,10 @@ and the log cannot drift apart. Regenerate after a change of panels or topics:
 every path against a daemon log read by the Foxglove-side reader, @mcap/core.)
 
 The same layout serves a recorded file and the live view (``ewbd run --live``): both carry
-the same channels.
+the same channels. Its control strip (E-stop, arm, disarm, reset, a setpoint, the parameters)
+works with ``ewbd serve``'s live view with service.live_control full (E-stop and disarm with
+safe); a button names only a service the live view advertises (``_service`` refuses anything
+else; ``tests/test_live_control_layout.py`` checks them against a running one).
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ from pathlib import Path
 import foxglove.layouts as fl
 
 from ewbd.mcaplog import schemas
+from ewbd.service.console import SERVICES
 
 LAYOUT_FILE = Path(__file__).resolve().parents[2] / "foxglove" / "ewbd-layout.json"
 
@@ -59,6 +63,24 @@ def _rule(value: str, color: str, label: str, operator: str = "=") -> fl.Indicat
 def _indicator(title: str, topic: str, field: str, rules: list[fl.IndicatorRule]) -> fl.IndicatorPanel:
     return fl.IndicatorPanel(title=title, config=fl.IndicatorConfig(
         path=_path(topic, field), style="background", rules=rules, fallback_color="#616161", fallback_label="NO DATA"))
+
+
+def _service(name: str) -> str:
+    """A service name, refused unless the live view's console serves it."""
+    if name not in {s.name for s in SERVICES}:
+        raise ValueError(f"layout names service {name}, which the live view does not serve")
+    return name
+
+
+#: a service call's timeout in the panels: above the daemon's own answer (service.request_timeout_s, 2 s)
+_CALL_TIMEOUT_S = 5.0
+
+
+def _button(title: str, service: str, text: str, color: str, tooltip: str) -> fl.ServiceCallPanel:
+    """A one-click service call (no request to edit): ``{}``."""
+    return fl.ServiceCallPanel(title=title, config=fl.ServiceCallConfig(
+        service_name=_service(service), request_payload="{}", button_text=text, button_color=color,
+        button_tooltip=tooltip, editing_mode=False, timeout_seconds=_CALL_TIMEOUT_S))
 
 
 def _item(content, proportion: float = 1.0) -> fl.SplitItem:
@@ -132,11 +154,29 @@ def _side() -> fl.SplitContainer:
     events = fl.LogPanel(title="Events", config=fl.LogConfig(topic_to_render=schemas.EVENTS_TOPIC, show_level=True,
                                                               show_name=True, show_time=True))
     return fl.SplitContainer(direction="column", items=[
+        _item(_controls(), 0.9),
         _item(fl.SplitContainer(direction="row", items=[_item(state), _item(output), _item(limit)]), 0.25),
         _item(fl.SplitContainer(direction="row", items=[_item(driver), _item(faults)]), 0.25),
-        _item(events, 1.5),
-        _item(fl.RawMessagesPanel(title="Control message", config=fl.RawMessagesConfig(topic_path=C)), 1.0),
+        _item(fl.ParametersPanel(title="Parameters (service.settable)"), 0.9),
+        _item(events, 1.1),
+        _item(fl.RawMessagesPanel(title="Control message", config=fl.RawMessagesConfig(topic_path=C)), 0.6),
     ])
+
+
+def _controls() -> fl.SplitContainer:
+    """The operator's strip, top right: E-stop (red, the largest), arm, disarm and reset, and a
+    setpoint with its request to edit (the control protocol's field: N)."""
+    estop = _button("E-stop", "ewb/estop", "E-STOP", "#c62828",
+                    "PC_EStop and the safe state at the next tick, latched until reset; never refused")
+    buttons = fl.SplitContainer(direction="row", items=[
+        _item(_button("Arm", "ewb/arm", "Arm", "#2e7d32", "arm (the setpoint is 0 N until one is sent)")),
+        _item(_button("Disarm", "ewb/disarm", "Disarm", "#616161", "to the safe state: 0 V, output off")),
+        _item(_button("Reset", "ewb/reset", "Reset fault", "#ef6c00", "clear a latched fault (disarmed after)"))])
+    setpoint = fl.ServiceCallPanel(title="Setpoint (N)", config=fl.ServiceCallConfig(
+        service_name=_service("ewb/setpoint"), request_payload=json.dumps({"value": 1000}), layout="horizontal",
+        button_text="Send setpoint", button_color="#1565c0", button_tooltip="hold this force (armed only)",
+        editing_mode=True, timeout_seconds=_CALL_TIMEOUT_S))
+    return fl.SplitContainer(direction="column", items=[_item(estop, 1.2), _item(buttons, 0.8), _item(setpoint, 1.0)])
 
 
 def layout_json() -> str:
@@ -157,6 +197,23 @@ def message_paths(layout: dict) -> list[str]:
                 for key in ("path", "topicToRender", "topicPath"):
                     if key in cfg:
                         found.append(cfg[key])
+            for v in node.values():
+                walk(v)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v)
+    walk(layout)
+    return found
+
+
+def service_names(layout: dict) -> list[str]:
+    """Every service a layout's Service Call panels call."""
+    found: list[str] = []
+
+    def walk(node) -> None:
+        if isinstance(node, dict):
+            if node.get("type") == "panel" and node.get("panelType") == "ServiceCall":
+                found.append(node["config"]["serviceName"])
             for v in node.values():
                 walk(v)
         elif isinstance(node, list):
