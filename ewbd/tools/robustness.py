@@ -128,9 +128,17 @@ class SampledPlant:
         return margins_from_response(self.w_radps, self.loop_response(coeffs))
 
     def closed_loop_matrix(self, coeffs: dict[str, float]) -> np.ndarray:
+        """[[Ad - Dc Bd C, Bd Cc], [-Bc C, Ac]] (filled block by block: np.block's checks cost more than
+        the arithmetic, and a tuning builds thousands)."""
         ac, bc, cc, dc = controller_state_space(coeffs)
         ad, bd, c = self.ad, self.bd, self.c
-        return np.block([[ad - dc * bd @ c, bd @ cc], [-bc @ c, ac]])
+        n = ad.shape[0]
+        m = np.empty((n + 2, n + 2))
+        m[:n, :n] = ad - dc * bd @ c
+        m[:n, n:] = bd @ cc
+        m[n:, :n] = -bc @ c
+        m[n:, n:] = ac
+        return m
 
     def closed_loop_poles(self, coeffs: dict[str, float]) -> np.ndarray:
         return np.linalg.eigvals(self.closed_loop_matrix(coeffs))

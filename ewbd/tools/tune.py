@@ -139,17 +139,20 @@ class Evaluator:
         (the search's shortcut: such a candidate is infeasible whatever its step response; its
         time-domain entries stay NaN, which the violation function counts as missed)."""
         out = np.full((len(candidates), len(self.scenarios), len(METRICS)), np.inf)
-        pairs = [(k, si) for k, params in enumerate(candidates) for si in range(len(self.scenarios))
-                 if self._linear(params, si, out[k, si], gate)]
+        coeffs = [[PID(params, c.dt_s).coefficients() for c in self.configs] for params in candidates]
+        # every pair's closed-loop poles in one call (LAPACK per matrix, as one call each would)
+        loops = np.array([self.plants[si].closed_loop_matrix(cf[si]) for cf in coeffs
+                          for si in range(len(self.scenarios))])
+        radii = np.max(np.abs(np.linalg.eigvals(loops)), axis=1).reshape(len(candidates), len(self.scenarios))
+        pairs = [(k, si) for k in range(len(candidates)) for si in range(len(self.scenarios))
+                 if self._linear(coeffs[k][si], float(radii[k, si]), si, out[k, si], gate)]
         if pairs:
             self._responses(candidates, pairs, out)
         return out
 
-    def _linear(self, params: ControllerParams, si: int, out: np.ndarray, gate: bool) -> bool:
+    def _linear(self, coeffs: dict[str, float], radius: float, si: int, out: np.ndarray, gate: bool) -> bool:
         """Spectral radius and margins into ``out``; whether the step response is to be simulated."""
         plant = self.plants[si]
-        coeffs = PID(params, self.configs[si].dt_s).coefficients()
-        radius = float(np.max(np.abs(plant.closed_loop_poles(coeffs))))
         out[_M["spectral_radius"]] = radius
         if not radius < 1.0:  # unstable: nothing else to measure (and the simulation would diverge)
             out[_M["gain_margin_db"]] = out[_M["phase_margin_deg"]] = out[_M["delay_margin_s"]] = -np.inf
