@@ -38,7 +38,7 @@ from ewbd.programmes import planned_envelope
 from ewbd.safety import Safety, check_timeouts_fit_rate
 
 if TYPE_CHECKING:
-    from ewbd.live import LiveView
+    from ewbd.live import LiveControl, LiveView
     from ewbd.mcaplog.writer import McapLogger
 
 __all__ = ["EarlySignals", "EventPrinter", "backend_class", "make_runner", "new_logger", "open_backend", "run_threaded",
@@ -116,10 +116,11 @@ def make_runner(config: EwbdConfig, driver: MotorDriver, pid: PID, programme: Pr
                       scheduling=Scheduling(config) if config.scheduling.enabled else None)
 
 
-def start_live_view(host: str, port: int, driver: MotorDriver) -> "LiveView":
-    """The live-view process (ewbd/live.py), its URL on stderr once it listens."""
+def start_live_view(host: str, port: int, driver: MotorDriver, control: "LiveControl | None" = None) -> "LiveView":
+    """The live-view process (ewbd/live.py), with ``control`` its operator console (``ewbd serve``),
+    its URL on stderr once it listens."""
     from ewbd.live import LiveView
-    view = LiveView(host, port, with_plant=driver.plant_state() is not None).start()
+    view = LiveView(host, port, with_plant=driver.plant_state() is not None, control=control).start()
     print(f"ewbd: live view on {view.url}", file=sys.stderr, flush=True)
     return view
 

@@ -377,15 +377,13 @@ class Service:
         sv = self.sv
         if sv.live_control == "off":
             return start_live_view(sv.live_host, sv.live_port, self.driver)
-        from ewbd.live import LiveControl, LiveView
+        from ewbd.live import LiveControl
         control = LiveControl(sv.live_control, sv.socket, timeout_s=sv.request_timeout_s + 2.0,
                               keepalive_s=sv.client_timeout_s / 3)
-        view = LiveView(sv.live_host, sv.live_port, with_plant=self.driver.plant_state() is not None,
-                        control=control).start()
+        view = start_live_view(sv.live_host, sv.live_port, self.driver, control)
         can = "E-stop and disarm the brake" if sv.live_control == "safe" else "operate the brake"
-        print(f"ewbd: live view on {view.url}\newbd: live_control {sv.live_control}: any process that reaches "
-              f"{sv.live_host}:{view.port} can {can} (foxglove-sdk's server has no authentication)",
-              file=sys.stderr, flush=True)
+        print(f"ewbd: live_control {sv.live_control}: any process that reaches {sv.live_host}:{view.port} can "
+              f"{can} (foxglove-sdk's server has no authentication)", file=sys.stderr, flush=True)
         return view
 
     # ------------------------------------------------------------------ supervisor
