@@ -7,6 +7,7 @@ result does not depend on how the samples are chunked or which process runs them
 from __future__ import annotations
 
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -53,4 +54,12 @@ def failing_chunk(chunk: tuple[int, int], bad_start: int) -> int:
     """The number of samples of the chunk, except the chunk starting at bad_start: ValueError."""
     if chunk[0] == bad_start:
         raise ValueError(f"chunk {chunk[0]} failed")
+    return chunk[1] - chunk[0]
+
+
+def dying_chunk(chunk: tuple[int, int], bad_start: int) -> int:
+    """As failing_chunk, but the chunk starting at bad_start kills its own process (as the kernel's
+    OOM killer would)."""
+    if chunk[0] == bad_start:
+        os.kill(os.getpid(), signal.SIGKILL)
     return chunk[1] - chunk[0]

@@ -2,8 +2,8 @@
 pool and on Dask, however the samples are chunked; a Dask worker killed mid-chunk changes nothing
 (the scheduler runs its chunk again); dask missing, a bad or unreachable scheduler address and a
 scheduler lost mid-sweep each end in one line with its exit status, and dask writes nothing of its
-own to stderr; a chunk's own exception reaches the caller; Ctrl-C closes the cluster (no worker
-process outlives it).
+own to stderr; a chunk's own exception reaches the caller, a chunk that kills every worker that
+runs it ends in one line; Ctrl-C closes the cluster (no worker process outlives it).
 
 The chunk functions (tests/distribute_chunks.py) do real numpy work seeded per sample index, so
 "the same bits" is a claim about the computation, not about a constant.
@@ -26,7 +26,7 @@ import pytest
 
 from ewbd.errors import ConfigError, EwbdError
 from ewbd.tools.distribute import map_chunks, sample_chunks
-from tests.distribute_chunks import failing_chunk, marked_chunk, sample_stats, stats_chunk
+from tests.distribute_chunks import dying_chunk, failing_chunk, marked_chunk, sample_stats, stats_chunk
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 2026
@@ -70,6 +70,15 @@ def test_a_chunks_own_error_is_raised(workers, dask, capfd):
     with pytest.raises(ValueError, match="chunk 4 failed"):
         map_chunks(functools.partial(failing_chunk, bad_start=4), sample_chunks(8, 2), workers=workers, dask=dask)
     assert capfd.readouterr().err == ""  # dask's workers log the failure; not on our stderr
+
+
+def test_a_chunk_that_kills_its_worker_every_time_one_line_exit_3(capfd):
+    """Dask runs it again on a new worker (distributed.scheduler.allowed-failures, 3 by default), then
+    gives up: one line, exit 3."""
+    with pytest.raises(EwbdError) as ei:
+        map_chunks(functools.partial(dying_chunk, bad_start=2), sample_chunks(6, 2), workers=1, dask="local")
+    assert ei.value.exit_code == 3 and "\n" not in str(ei.value) and "every worker that ran it died" in str(ei.value)
+    assert capfd.readouterr().err == ""
 
 
 def _marks(marks: Path, kind: str) -> dict[int, set[int]]:

@@ -12,12 +12,13 @@ of one) that the workers import by module name.
 from __future__ import annotations
 
 import logging
+import os
 import re
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures import as_completed as pool_completed
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack, contextmanager, suppress
 from typing import Any
 
 from ewbd.errors import ConfigError, EwbdError
@@ -27,6 +28,11 @@ from ewbd.errors import ConfigError, EwbdError
 RETRIES = 2
 #: how long to try to reach a scheduler at tcp://HOST:PORT before giving up
 CONNECT_TIMEOUT_S = 10.0
+#: how long closing a LocalCluster may take before we leave its workers to end with this process
+CLOSE_TIMEOUT_S = 60.0
+#: distributed's loggers at CRITICAL, as its worker processes read it (DASK_LOGGING) when they start
+_QUIET_LOGGING = repr({name: "critical" for name in ("distributed", "distributed.client", "distributed.gc",
+                                                     "tornado", "tornado.application", "bokeh")})
 _ADDRESS = re.compile(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+):\d{1,5}")
 _INSTALL_HINT = "--dask needs dask.distributed: pip install -e '.[dask]'"
 
@@ -94,18 +100,35 @@ def _on_dask(fn: Callable, chunks: list, workers: int, where: str, bar: Any, tim
     distributed = _import_distributed()
     with _quiet_dask_logs(), ExitStack() as stack:  # closed in reverse: the client, then the cluster
         if where == "local":
-            # loopback only, no dashboard (no port to collide with); workers log only what is fatal
-            cluster = stack.enter_context(distributed.LocalCluster(
-                n_workers=max(1, workers), threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address=None, silence_logs=logging.CRITICAL))
-            client = stack.enter_context(distributed.Client(cluster))
+            cluster = stack.enter_context(_local_cluster(distributed, max(1, workers)))
+            client = stack.enter_context(distributed.Client(cluster, set_as_default=False))
         else:
             try:
-                client = stack.enter_context(distributed.Client(where, timeout=timeout_s))
+                client = stack.enter_context(distributed.Client(where, timeout=timeout_s, set_as_default=False))
             except (OSError, TimeoutError) as exc:
                 raise ConfigError(f"--dask {where}: no Dask scheduler answered within {timeout_s:g} s "
                                   f"({_first_line(exc)})") from None
         return _gather(distributed, client, fn, chunks, bar)
+
+
+@contextmanager
+def _local_cluster(distributed: Any, workers: int) -> Iterator[Any]:
+    # loopback only; the scheduler's HTTP server on a free port (with dashboard_address None it still
+    # binds 8787 first and warns on stderr when that is taken)
+    cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                       dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
+    try:
+        yield cluster
+    finally:
+        # closing while a nanny restarts a worker that died races in distributed: a traceback on
+        # stderr, an AssertionError (can only join a started process), a hang (2024.1). So first the
+        # workers back (at once unless one died), then close, both bounded; if either fails, the
+        # chunks are done or their error is on its way, and the workers are daemonic children of
+        # this process that end with it
+        with suppress(Exception):
+            cluster.wait_for_workers(workers, timeout=CLOSE_TIMEOUT_S)
+        with suppress(Exception):
+            cluster.close(timeout=CLOSE_TIMEOUT_S)
 
 
 def _gather(distributed: Any, client: Any, fn: Callable, chunks: list, bar: Any) -> list:
@@ -116,15 +139,15 @@ def _gather(distributed: Any, client: Any, fn: Callable, chunks: list, bar: Any)
     try:
         # with_results: the client fetches each result as its chunk ends (half the wall time per
         # task of a result() call per future); a chunk's own exception is raised here
-        for f, result in distributed.as_completed(futures, with_results=True):
+        for f, result in distributed.as_completed(futures, loop=client.loop, with_results=True):
             if f.cancelled():  # the client cancels every future when it loses the scheduler
                 raise distributed.CancelledError(_first_line(result) if isinstance(result, BaseException) else "")
             out[index[f.key]] = result
             done += 1
             bar.update(1)
-    except distributed.KilledWorker as exc:
-        raise EwbdError(f"Dask: a chunk was running on every one of the workers that died "
-                        f"({_first_line(exc)})") from None
+    except distributed.KilledWorker:
+        raise EwbdError(f"Dask: gave up on a chunk after {done} of {len(chunks)}: every worker that ran it "
+                        "died (out of memory?)") from None
     except (distributed.CancelledError, OSError) as exc:
         raise EwbdError(f"Dask: lost the scheduler after {done} of {len(chunks)} chunks "
                         f"({_first_line(exc) or type(exc).__name__})") from None
@@ -134,15 +157,22 @@ def _gather(distributed: Any, client: Any, fn: Callable, chunks: list, bar: Any)
 @contextmanager
 def _quiet_dask_logs(level: int = logging.CRITICAL) -> Iterator[None]:
     """distributed logs to stderr at INFO by itself; a user sees the bar and our one-line errors.
-    Each of its configured loggers (distributed, distributed.client, ...) has a handler of its own."""
+    Here: each of its configured loggers (distributed, distributed.client, ...) has a handler of its
+    own; in the worker processes that start meanwhile: DASK_LOGGING, read as they import distributed
+    (before any worker logs). A DASK_LOGGING of the user's own is theirs: then nothing changes."""
+    if "DASK_LOGGING" in os.environ:
+        yield
+        return
     names = [n for n in list(logging.root.manager.loggerDict) if n.split(".")[0] in ("distributed", "tornado")]
     handlers = [h for n in names for h in logging.getLogger(n).handlers if isinstance(h, logging.StreamHandler)]
     before = [h.level for h in handlers]
     for h in handlers:
         h.setLevel(level)
+    os.environ["DASK_LOGGING"] = _QUIET_LOGGING
     try:
         yield
     finally:
+        os.environ.pop("DASK_LOGGING", None)
         for h, lv in zip(handlers, before):
             h.setLevel(lv)
 
