@@ -16,6 +16,8 @@ else; ``tests/test_live_control_layout.py`` checks them against a running one).
 """
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import json
 import sys
 from pathlib import Path
@@ -184,43 +186,31 @@ def layout_json() -> str:
     return json.dumps(json.loads(build_layout().to_json()), indent=2, ensure_ascii=False) + "\n"
 
 
+def _panels(node) -> Iterator[dict]:
+    """Every panel of a layout's JSON, depth first (the one walk the path and service checks share)."""
+    if isinstance(node, dict):
+        if node.get("type") == "panel":
+            yield node
+        for v in node.values():
+            yield from _panels(v)
+    elif isinstance(node, list):
+        for v in node:
+            yield from _panels(v)
+
+
 def message_paths(layout: dict) -> list[str]:
     """Every topic or message path a layout's panels name (Plot series, Indicator, Log, Raw Messages)."""
     found: list[str] = []
-
-    def walk(node) -> None:
-        if isinstance(node, dict):
-            if node.get("type") == "panel":
-                cfg = node.get("config", {})
-                for s in cfg.get("paths", []) or []:
-                    found.append(s["value"])
-                for key in ("path", "topicToRender", "topicPath"):
-                    if key in cfg:
-                        found.append(cfg[key])
-            for v in node.values():
-                walk(v)
-        elif isinstance(node, list):
-            for v in node:
-                walk(v)
-    walk(layout)
+    for panel in _panels(layout):
+        cfg = panel.get("config", {})
+        found += [s["value"] for s in cfg.get("paths", []) or []]
+        found += [cfg[key] for key in ("path", "topicToRender", "topicPath") if key in cfg]
     return found
 
 
 def service_names(layout: dict) -> list[str]:
     """Every service a layout's Service Call panels call."""
-    found: list[str] = []
-
-    def walk(node) -> None:
-        if isinstance(node, dict):
-            if node.get("type") == "panel" and node.get("panelType") == "ServiceCall":
-                found.append(node["config"]["serviceName"])
-            for v in node.values():
-                walk(v)
-        elif isinstance(node, list):
-            for v in node:
-                walk(v)
-    walk(layout)
-    return found
+    return [p["config"]["serviceName"] for p in _panels(layout) if p.get("panelType") == "ServiceCall"]
 
 
 def main(argv: list[str] | None = None) -> int:
