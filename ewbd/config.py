@@ -16,7 +16,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, conlist, model_validator
 
 from ewbd.errors import ConfigError, SelfLockingError
-from sim_backend.params import PlantParams, SelfLockingDesign, SensorParams
+from sim_backend.params import PlantParams, RigParams, SelfLockingDesign, SensorParams
 
 DEFAULTS_FILE = Path(__file__).with_name("defaults") / "ewbd.yaml"
 # allow_inf_nan=False: a NaN or infinite value is never a setting (the walk in build_config names
@@ -342,6 +342,7 @@ class SchedulingParams(BaseModel):
 class EwbdConfig(BaseModel):
     model_config = _STRICT
     plant: PlantParams
+    rig: RigParams
     sensors: SensorParams
     controller: ControllerParams
     loop: LoopParams

@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from ewbd.controller import PID, BatchPID
+from ewbd.drivers.base import BackendFault
 from ewbd.drivers.model import ModelDriver
 from ewbd.loop.cycle import ControlCycle
 from ewbd.profiles import Profile
@@ -51,9 +52,13 @@ class SimResult:
     omega_m_radps: np.ndarray
     i_m_a: np.ndarray
     clamp_force_n: np.ndarray
+    pad_temp_c: np.ndarray         # the plant's pad temperature and friction (the friction model;
+    mu: np.ndarray                 #   constant without it)
+    screw_back_driven: np.ndarray  # the screw's mode (screw efficiency by direction; False without it)
+    fault: str | None = None       # what ended the run early (the plant self-locked); None: it ran to its end
 
 
-_SIGNALS = [f.name for f in fields(SimResult)][1:]
+_SIGNALS = [f.name for f in fields(SimResult)][1:-1]
 
 
 def simulate(config: EwbdConfig, profile: Profile, duration_s: float | None = None) -> SimResult:
@@ -71,19 +76,30 @@ def simulate(config: EwbdConfig, profile: Profile, duration_s: float | None = No
     tick = cycle.tick
     rows = []
     append = rows.append
-    for k in range(ticks):
-        t = k * dt
-        s = tick(t, t)
-        x = plant.x
-        append((t, cycle.setpoint_n, s.force_n, s.current_a, s.encoder_counts, s.encoder_angle_rad,
-                pid.voltage_cmd_v, pid.p_term_v, pid.i_term_v, pid.d_term_v, pid.saturated,
-                x[0], x[1], x[2] - plant.theta_rest_rad, x[3], x[4], plant.force_n))
+    fault = None
+    try:
+        for k in range(ticks):
+            t = k * dt
+            s = tick(t, t)
+            x = plant.x
+            append((t, cycle.setpoint_n, s.force_n, s.current_a, s.encoder_counts, s.encoder_angle_rad,
+                    pid.voltage_cmd_v, pid.p_term_v, pid.i_term_v, pid.d_term_v, pid.saturated,
+                    x[0], x[1], x[2] - plant.theta_rest_rad, x[3], x[4], plant.force_n,
+                    plant.pad_temp_c, plant.mu, plant.screw_mode))
+    except BackendFault as exc:  # the plant self-locked: the run ends at the last whole tick
+        fault = exc.kind
     cols = np.array(rows, dtype=float).reshape(-1, len(_SIGNALS)).T
     data = dict(zip(_SIGNALS, cols))
     data["encoder_counts"] = data["encoder_counts"].astype(np.int64)
     data["saturated"] = data["saturated"].astype(bool)
-    return SimResult(rate_hz=config.loop.rate_hz, **data)
+    data["screw_back_driven"] = data["screw_back_driven"].astype(bool)
+    return SimResult(rate_hz=config.loop.rate_hz, **data, fault=fault)
 
+
+#: signals of the plant's extensions, which the batched engine does not model (PlantValues refuses them)
+_SCALAR_ONLY = ("pad_temp_c", "mu", "screw_back_driven")
+#: what ``simulate_batch`` can record
+BATCH_SIGNALS = tuple(s for s in _SIGNALS if s not in _SCALAR_ONLY)
 
 #: the signals the step metrics need (``simulate_batch`` records these unless told otherwise)
 METRIC_SIGNALS = ("force_n", "current_a", "voltage_cmd_v", "omega_m_radps", "saturated")
@@ -112,9 +128,9 @@ def simulate_batch(config: EwbdConfig, profile: Profile, n: int, *, plant: Mappi
     """``simulate`` for N samples of ``config`` at once: ``plant``/``controller``/``sensors`` map a
     key of that section to N values (or one, for all). Sample i equals ``simulate`` of the config
     with those keys set to their i-th values, within rounding (tests/test_engine_batch.py)."""
-    bad = sorted(set(signals) - set(_SIGNALS) - {"setpoint_n"})
+    bad = sorted(set(signals) - set(BATCH_SIGNALS))
     if bad:
-        raise KeyError(f"no signal {bad[0]!r} (signals: {', '.join(_SIGNALS)})")
+        raise KeyError(f"no signal {bad[0]!r} (signals: {', '.join(BATCH_SIGNALS)})")
     duration = profile.duration_s if duration_s is None else duration_s
     ticks = checked_ticks(duration, config.loop.rate_hz,
                           f"profile {profile.name}" if duration_s is None else "duration", in_memory=True)
@@ -124,7 +140,7 @@ def simulate_batch(config: EwbdConfig, profile: Profile, n: int, *, plant: Mappi
     pid = BatchPID(config.controller, controller or {}, n, dt)
     t = np.arange(ticks) * dt
     r = np.array([profile.value(k * dt) for k in range(ticks)], dtype=float)
-    keep = [s for s in _SIGNALS[2:] if s in signals]  # t_s and setpoint_n: shared, below
+    keep = [s for s in BATCH_SIGNALS[2:] if s in signals]  # t_s and setpoint_n: shared, below
     out = {s: np.empty((ticks, n), dtype=bool if s == "saturated" else np.int64 if s == "encoder_counts"
                        else float) for s in keep}
     record = _recorder(out, bplant, pid)

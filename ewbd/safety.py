@@ -38,7 +38,8 @@ class LoopState(str, Enum):
 
 #: detection names: the summary counts faults by these, the README's table lists them
 DETECTIONS = ("telemetry_stale", "heartbeat_stale", "e2e_errors", "driver_fault", "bus", "limit", "non_finite",
-              "plausibility", "overruns", "log_writer", "backend", "estop", "self_locking", "experiment")
+              "plausibility", "overruns", "log_writer", "backend", "estop", "self_locking", "experiment",
+              "plant_self_locked")
 
 #: a timeout must span at least this many loop periods (one late frame must not fault)
 MIN_TIMEOUT_PERIODS = 3

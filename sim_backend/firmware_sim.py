@@ -69,7 +69,7 @@ class FirmwareSim:
         if not self.rate_hz > 0:
             raise ValueError(f"firmware rate {self.rate_hz!r} Hz: must be > 0")
         self.dt_s = 1.0 / self.rate_hz
-        self.plant = Plant(config.plant, self.dt_s)
+        self.plant = Plant(config.plant, self.dt_s, config.rig)
         self.sensors = Sensors(config.sensors)
         self.status_period_s = proto.cycle_time_s("DRV_Status", self.rate_hz)
         self.estop_delay_s = (proto.spec("DRV_EStop").delay_time_ms or 10) / 1000.0

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from sim_backend.expm import expm
-from sim_backend.params import PlantParams
+from sim_backend.params import EXTENSION_KEYS, PlantParams
 
 STATE_NAMES = ("x_w_m", "v_w_mps", "theta_m_rad", "omega_m_radps", "i_m_a")
 
@@ -30,8 +30,10 @@ class ContinuousModel:
 
 
 def continuous_model(p: PlantParams | PlantValues, mu: float | np.ndarray | None = None,
-                     in_contact: bool = True) -> ContinuousModel:
+                     in_contact: bool = True, eta: float | None = None) -> ContinuousModel:
     """A, B, C, D of the 5-state plant. ``in_contact=False`` drops the calliper (pad off the disc).
+    ``eta`` replaces ``screw_efficiency`` as the divisor of the motor row's screw terms: the
+    back-driven screw (sim_backend/friction.py) is ``eta = 1 / eta_b`` (its terms multiplied by eta_b).
 
     With ``PlantValues`` (each key an array over N samples) the matrices are stacked, (N, 5, 5) ...:
     the one definition of the model for the scalar plant and the batched engine (each entry is the
@@ -44,7 +46,8 @@ def continuous_model(p: PlantParams | PlantValues, mu: float | np.ndarray | None
     k_cal = p.caliper_stiffness_n_per_m if in_contact else 0.0 * p.caliper_stiffness_n_per_m
     kw = k_cal * t * (mu - t)  # misprint 1 corrected: (mu - t), restoring when t > mu
     ka, da = p.screw_stiffness_n_per_m, p.screw_damping_n_s_per_m
-    jm, eta = p.motor_inertia_kg_m2, p.screw_efficiency
+    jm = p.motor_inertia_kg_m2
+    eta = p.screw_efficiency if eta is None else eta
     shape = np.shape(kw)
     A = np.zeros(shape + (5, 5))
     A[..., 0, 1] = 1
@@ -76,6 +79,10 @@ def _elementwise(f, x):
     return np.array([f(float(v)) for v in values])[inverse].reshape(np.shape(x))
 
 
+class BatchRefused(ValueError):
+    """A configuration the batched engine does not model (an extension that moves the matrices per tick)."""
+
+
 class PlantValues:
     """The plant's keys as arrays over N samples (the batched engine's ``PlantParams``).
 
@@ -86,7 +93,11 @@ class PlantValues:
     def __init__(self, base: PlantParams, overrides: Mapping[str, Any], n: int):
         if base.mu_table is not None:
             raise ValueError("plant.mu_table is not batched (a sweep varies plant.mu): unset the table")
-        names = set(type(base).model_fields) - {"mu_table"}
+        on = base.extensions_on + [k for k in overrides if k in EXTENSION_KEYS]
+        if on:
+            raise BatchRefused(f"plant.{on[0]} is not batched (the batched engine is the linear model: its matrices "
+                               "are fixed per sample); the scalar engine runs it")
+        names = set(type(base).model_fields) - {"mu_table"} - EXTENSION_KEYS
         unknown = sorted(set(overrides) - names)
         if unknown:
             raise KeyError(f"plant has no key {unknown[0]!r}")

@@ -19,6 +19,16 @@ class SelfLockingDesign(ValueError):
     """tan(alpha) <= mu: the wedge self-locks, the linear model and the safe state do not hold."""
 
 
+#: the keys of the screw-by-direction and pad-friction extensions (sim_backend/friction.py); the
+#: batched engine is the linear model and leaves them out (a sample that needs one runs on ``Plant``)
+EXTENSION_KEYS = frozenset({
+    "screw_efficiency_by_direction", "screw_mean_diameter_m", "screw_mode_switch_ticks",
+    "screw_mode_switch_speed_radps", "pad_thermal_enabled", "pad_heat_capacity_j_per_k",
+    "pad_thermal_resistance_k_per_w", "pad_heat_share", "pad_effective_radius_m", "ambient_temp_c",
+    "mu_ref_temp_c", "mu_temp_coeff_per_k", "mu_fade_temp_c", "mu_fade_coeff_per_k", "wet_table",
+    "mu_low_speed_radps"})
+
+
 class PlantParams(BaseModel):
     """The EWB of the reference design (section 3), SI units; the unit is in each key."""
 
@@ -46,6 +56,30 @@ class PlantParams(BaseModel):
     air_gap_m: float = Field(ge=0, description="pad-to-disc gap at rest, normal to the disc")
     mu_table: list[conlist(float, min_length=2, max_length=2)] | None = Field(
         default=None, description="friction over time [[t_s, mu], ...], linear between points; replaces mu")
+    # The screw's efficiency by direction (sim_backend/friction.py), off by default: driving, the
+    # screw terms of the motor row are divided by screw_efficiency (eta_f); back-driven, multiplied
+    # by eta_b, which follows from the screw's lead and mean diameter.
+    screw_efficiency_by_direction: bool
+    screw_mean_diameter_m: float = Field(gt=0, description="d_m: tan(lead angle) = lead_m / (pi d_m)")
+    screw_mode_switch_ticks: int = Field(ge=1, description="the power through the screw keeps the other "
+                                                           "sign this many plant steps ...")
+    screw_mode_switch_speed_radps: float = Field(ge=0, description="... with |omega_m| above this: the mode switches")
+    # Pad friction that moves (sim_backend/friction.py), off by default:
+    # mu = mu_base(t) f_T(T) f_wet(t) s(omega_disc), with the disc speed from the rig section.
+    pad_thermal_enabled: bool = Field(description="lumped pad temperature; off: f_T = 1")
+    pad_heat_capacity_j_per_k: float = Field(gt=0, description="C")
+    pad_thermal_resistance_k_per_w: float = Field(gt=0, description="R, pad to ambient")
+    pad_heat_share: float = Field(ge=0, le=1, description="s_pad: the pad's share of the friction heat")
+    pad_effective_radius_m: float = Field(gt=0, description="r_eff: friction radius on the disc")
+    ambient_temp_c: float = Field(gt=-273.15, description="T_amb, and the pad's temperature at rest")
+    mu_ref_temp_c: float = Field(gt=-273.15, description="T_ref: f_T = 1 here")
+    mu_temp_coeff_per_k: float = Field(description="k_T: f_T = 1 + k_T (T - T_ref)")
+    mu_fade_temp_c: float | None = Field(default=None, gt=-273.15, description="T_fade: f_T falls beyond it; null: no fade")
+    mu_fade_coeff_per_k: float = Field(ge=0, description="f_T's fall per kelvin beyond T_fade")
+    wet_table: list[conlist(float, min_length=2, max_length=2)] | None = Field(
+        default=None, description="f_wet over time [[t_s, factor], ...]; null: dry (1)")
+    mu_low_speed_radps: float | None = Field(
+        default=None, gt=0, description="omega_s of s(omega) = tanh(omega / omega_s); null: off (s = 1)")
 
     @model_validator(mode="after")
     def _not_self_locking(self) -> "PlantParams":
@@ -60,7 +94,34 @@ class PlantParams(BaseModel):
             times = [ts for ts, _ in self.mu_table]
             if not times or any(b < a for a, b in zip(times, times[1:])) or min(mus[1:]) <= 0:
                 raise ValueError("mu_table: needs [[t_s, mu], ...] with non-decreasing t_s and mu > 0")
+        if self.wet_table is not None:
+            check_table(self.wet_table, "wet_table", "f_wet", positive=True)
+        if self.screw_efficiency_by_direction:
+            eta_b = self.back_driven_efficiency
+            if eta_b <= 0:
+                raise ValueError(
+                    f"screw_efficiency {self.screw_efficiency:g} with lead_m {self.lead_m:g} and "
+                    f"screw_mean_diameter_m {self.screw_mean_diameter_m:g}: the back-driven efficiency is "
+                    f"{eta_b:.3f} <= 0, the screw self-locks (0 V would not release the brake); use a larger "
+                    "lead_m or screw_efficiency, or a smaller screw_mean_diameter_m")
         return self
+
+    @property
+    def back_driven_efficiency(self) -> float:
+        """eta_b from the screw geometry (friction.back_driven_efficiency)."""
+        from sim_backend.friction import back_driven_efficiency
+        return back_driven_efficiency(self.screw_efficiency, self.lead_m, self.screw_mean_diameter_m)
+
+    @property
+    def friction_varies(self) -> bool:
+        """Whether mu is the friction model's (temperature, water, disc speed), not mu or mu_table alone."""
+        return self.pad_thermal_enabled or self.wet_table is not None or self.mu_low_speed_radps is not None
+
+    @property
+    def extensions_on(self) -> list[str]:
+        """The names of this issue's extensions that are on (the batched engine refuses them)."""
+        on = [k for k in ("screw_efficiency_by_direction", "pad_thermal_enabled") if getattr(self, k)]
+        return on + [k for k in ("wet_table", "mu_low_speed_radps") if getattr(self, k) is not None]
 
     @property
     def beta_rad(self) -> float:
@@ -91,6 +152,42 @@ class PlantParams(BaseModel):
             out.append(f"plant: brake factor C* = {c:.1f} exceeds brake_factor_warn_above = "
                        f"{self.brake_factor_warn_above:g}: close to self-locking, force is very sensitive to mu")
         return out
+
+
+def check_table(table: list[list[float]], key: str, what: str, positive: bool = False) -> None:
+    """A table over time [[t_s, value], ...]: at least one point, t_s non-decreasing, values >= 0
+    (> 0 with ``positive``). ValueError naming ``key`` otherwise."""
+    times = [ts for ts, _ in table]
+    values = [v for _, v in table]
+    if not times or any(b < a for a, b in zip(times, times[1:])):
+        raise ValueError(f"{key}: needs [[t_s, {what}], ...] with non-decreasing t_s")
+    if min(values) < 0 or (positive and min(values) <= 0):
+        raise ValueError(f"{key}: {what} must be {'> 0' if positive else '>= 0'} (got {min(values):g})")
+
+
+class RigParams(BaseModel):
+    """The test rig around the brake. Config-only on the rig today (ewbd does not drive the
+    dynamometer: the key records what it ran at); the model plant uses it."""
+
+    model_config = _STRICT
+
+    disc_speed_radps: float | list[conlist(float, min_length=2, max_length=2)] = Field(
+        description="disc speed, >= 0: a constant or [[t_s, value], ...], linear between points")
+
+    @model_validator(mode="after")
+    def _check(self) -> "RigParams":
+        if isinstance(self.disc_speed_radps, list):
+            check_table(self.disc_speed_radps, "disc_speed_radps", "value")
+        elif self.disc_speed_radps < 0:
+            raise ValueError(f"disc_speed_radps must be >= 0 (got {self.disc_speed_radps:g})")
+        return self
+
+    def disc_speed_columns(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The disc speed as a table (times, values); ((0,), (value,)) for a constant."""
+        v = self.disc_speed_radps
+        if isinstance(v, list):
+            return tuple(ts for ts, _ in v), tuple(x for _, x in v)
+        return (0.0,), (float(v),)
 
 
 def brake_factor(alpha_deg: float, mu: float, geometry: str) -> float:

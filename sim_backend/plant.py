@@ -14,8 +14,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sim_backend import friction
+from sim_backend.friction import BACK_DRIVEN, DRIVING, MU_CACHE_SIZE, MU_GRID, friction_power_w
 from sim_backend.model import PlantValues, continuous_model, zoh, zoh_stack
-from sim_backend.params import PlantParams
+from sim_backend.params import PlantParams, RigParams
 from sim_backend.table import piecewise_linear
 
 
@@ -48,11 +50,22 @@ def _stepper(ad: tuple[float, ...], bd: tuple[float, ...]) -> Callable[[list[flo
 _new_tuple = tuple.__new__
 
 
+class PlantSelfLocked(RuntimeError):
+    """The plant's friction reached tan(alpha) during a run: the wedge self-locks, 0 V no longer
+    releases it, and the linear model ends there (``plant_self_locked``, apart from the gain
+    scheduler's ``self_locking`` guard on its estimate)."""
+
+    def __init__(self, time_s: float, mu: float, tan_alpha: float, pad_temp_c: float):
+        super().__init__(f"plant friction mu {mu:.4f} reached tan(alpha) {tan_alpha:.4f} at t = {time_s:.3f} s "
+                         f"(pad at {pad_temp_c:.1f} C): the wedge self-locks")
+        self.time_s, self.mu, self.tan_alpha, self.pad_temp_c = time_s, mu, tan_alpha, pad_temp_c
+
+
 class _Discrete:
     __slots__ = ("ad", "bd", "advance")
 
-    def __init__(self, params: PlantParams, dt_s: float, mu: float, in_contact: bool):
-        ad, bd = zoh(continuous_model(params, mu=mu, in_contact=in_contact), dt_s)
+    def __init__(self, params: PlantParams, dt_s: float, mu: float, in_contact: bool, eta: float | None = None):
+        ad, bd = zoh(continuous_model(params, mu=mu, in_contact=in_contact, eta=eta), dt_s)
         self.ad = tuple(float(v) for v in ad.ravel())
         self.bd = tuple(float(v) for v in bd.ravel())
         self.advance = _stepper(self.ad, self.bd)
@@ -64,15 +77,37 @@ class Plant:
     Extensions (off by default, see PlantParams): the air gap (x_w is measured from pad
     contact; the wedge starts ``air_gap_m / tan(alpha)`` short of it, and without
     contact there is no calliper force and no clamping force, which also models pad
-    lift-off on a release overshoot); and a friction coefficient over time
-    (``mu_table``), re-discretized whenever mu changes.
+    lift-off on a release overshoot); a friction coefficient over time
+    (``mu_table``), re-discretized whenever mu changes; and those of sim_backend/friction.py,
+    stepped by ``_step_extended`` in this order each step:
+
+    1. mu = mu_base(t) f_T(T) f_wet(t) s(omega_disc(t)) at the step's start; at or beyond
+       tan(alpha) the step raises ``PlantSelfLocked`` (never a NaN);
+    2. the state advances on the discretization of (mu rounded to ``MU_GRID``, contact, screw mode),
+       kept in a bounded cache: no matrix exponential per tick;
+    3. the pad heats with the step's friction power (mu and F_c of its start, held);
+    4. the screw mode follows the power through the screw: it switches once that power has kept
+       the other sign ``screw_mode_switch_ticks`` steps in a row and |omega_m| exceeds
+       ``screw_mode_switch_speed_radps`` (the mode of the next step).
     """
 
-    def __init__(self, params: PlantParams, dt_s: float):
+    def __init__(self, params: PlantParams, dt_s: float, rig: RigParams | None = None):
         if not dt_s > 0:
             raise ValueError(f"plant step dt_s must be > 0, got {dt_s!r}")
         self.params = params
+        self.rig = rig
         self.dt_s = float(dt_s)
+        self._by_direction = params.screw_efficiency_by_direction
+        self._friction_varies = params.friction_varies
+        # the divisor of the motor row's screw terms per mode: eta_f driving, 1/eta_b back-driven
+        self.etas = (params.screw_efficiency,
+                     1.0 / params.back_driven_efficiency if self._by_direction else params.screw_efficiency)
+        self._speed_table = rig.disc_speed_columns() if rig is not None else ((0.0,), (0.0,))
+        self._wet_table = (tuple(t for t, _ in params.wet_table), tuple(v for _, v in params.wet_table)
+                           ) if params.wet_table is not None else None
+        self._screw_power = friction.screw_power(params)
+        self._speed_const = self._speed_table[1][0] if len(self._speed_table[0]) == 1 else None
+        self._radius_m = params.pad_effective_radius_m
         self._tan_alpha = math.tan(math.radians(params.alpha_deg))
         self._k_force = params.caliper_stiffness_n_per_m * self._tan_alpha
         self._gap = params.air_gap_enabled  # read every step
@@ -83,6 +118,9 @@ class Plant:
         self._mu = params.mu_at(0.0)
         self._contact = self._discrete(self._mu, True)
         self._free = self._discrete(self._mu, False) if params.air_gap_enabled else None
+        self._friction_at = self._friction_model()
+        if self._by_direction or self._friction_varies:
+            self.step = self._step_extended  # the linear model's step stays as it was, bit for bit
         self.reset()
 
     def _discrete(self, mu: float, in_contact: bool) -> _Discrete:
@@ -93,6 +131,101 @@ class Plant:
                 self._cache.clear()
             d = self._cache[key] = _Discrete(self.params, self.dt_s, mu, in_contact)
         return d
+
+    def _discrete_on_grid(self, j: int, in_contact: bool, mode: int) -> _Discrete:
+        """The discretization at mu = j MU_GRID, least recently used dropped beyond MU_CACHE_SIZE."""
+        cache = self._grid_cache
+        key = (j, in_contact, mode)
+        d = cache.get(key)
+        if d is None:
+            if len(cache) >= MU_CACHE_SIZE:
+                del cache[next(iter(cache))]
+            d = cache[key] = _Discrete(self.params, self.dt_s, j * MU_GRID, in_contact, self.etas[mode])
+        else:
+            cache[key] = cache.pop(key)  # most recently used last
+        return d
+
+    def friction_now(self, t_s: float) -> float:
+        """The plant's mu at ``t_s`` with the current pad temperature (the friction model, step 1)."""
+        return self._friction_at(t_s, self.disc_speed_radps(t_s))
+
+    def disc_speed_radps(self, t_s: float) -> float:
+        speed = self._speed_table
+        return speed[1][0] if len(speed[0]) == 1 else piecewise_linear(*speed, t_s)
+
+    def _friction_model(self) -> Callable[[float, float], float]:
+        """mu(t, omega_disc) = mu_base(t) f_T(T) f_wet(t) s(omega_disc), T the pad's now: only the
+        factors that are on, bound once (it runs every step)."""
+        p = self.params
+        mu_varies, mu_table, mu0 = self._mu_varies, self._mu_table, p.mu
+        thermal, wet = p.pad_thermal_enabled, self._wet_table
+        omega_s = p.mu_low_speed_radps
+        temperature_factor, speed_factor = friction.temperature_factor, friction.speed_factor
+        ref, k_t, fade, k_fade = p.mu_ref_temp_c, p.mu_temp_coeff_per_k, p.mu_fade_temp_c, p.mu_fade_coeff_per_k
+
+        def mu_at(t_s: float, disc_speed_radps: float) -> float:
+            mu = piecewise_linear(*mu_table, t_s) if mu_varies else mu0
+            if thermal:
+                mu *= temperature_factor(self.pad_temp_c, ref, k_t, fade, k_fade)
+            if wet is not None:
+                mu *= piecewise_linear(*wet, t_s)
+            if omega_s is not None:
+                mu *= speed_factor(disc_speed_radps, omega_s)
+            return mu
+        return mu_at
+
+    def _step_extended(self, voltage_v: float) -> float:
+        """``step`` with the extensions on (the class docstring's steps 1-4)."""
+        t = self.steps * self.dt_s
+        f0 = self._clamp_force_n
+        speed = self._speed_const if self._speed_const is not None else self.disc_speed_radps(t)
+        if self._friction_varies:
+            mu = self._friction_at(t, speed)
+            if mu >= self._tan_alpha:
+                self.self_locked = True
+                raise PlantSelfLocked(t, mu, self._tan_alpha, self.pad_temp_c)
+            self.mu = mu
+            x = self.x
+            d = self._discrete_on_grid(round(mu / MU_GRID), self._free is None or x[0] >= 0.0, self.screw_mode)
+        else:
+            mu = self.mu = piecewise_linear(*self._mu_table, t) if self._mu_varies else self._mu
+            x = self.x
+            d = self._discrete_exact(mu, self._free is None or x[0] >= 0.0, self.screw_mode)
+        x = self.x = d.advance(x, voltage_v)
+        self.steps += 1
+        f = self._clamp_force_n = self._force_at(x[0])
+        if self._thermal is not None:
+            self.pad_temp_c = self._thermal.step(friction_power_w(mu, f0, speed, self._radius_m))
+        if self._by_direction:
+            self._follow_power(x)
+        return f
+
+    def _discrete_exact(self, mu: float, in_contact: bool, mode: int) -> _Discrete:
+        """Without the friction model: mu exact (plant.mu or mu_table), as the linear model's step has it."""
+        if mode == DRIVING:
+            return self._discrete(mu, in_contact)
+        key = (mu, in_contact, mode)
+        d = self._grid_cache.get(key)
+        if d is None:
+            if len(self._grid_cache) >= MU_CACHE_SIZE:
+                del self._grid_cache[next(iter(self._grid_cache))]
+            d = self._grid_cache[key] = _Discrete(self.params, self.dt_s, mu, in_contact, self.etas[mode])
+        return d
+
+    def _follow_power(self, x: list[float]) -> None:
+        """Step 4: the screw mode for the next step, from the power through the screw now."""
+        power = self._screw_power(x)
+        mode = self.screw_mode
+        against = (power < 0.0) if mode == DRIVING else (power > 0.0)
+        if not against:
+            self._against_ticks = 0
+            return
+        self._against_ticks += 1
+        p = self.params
+        if self._against_ticks >= p.screw_mode_switch_ticks and abs(x[3]) > p.screw_mode_switch_speed_radps:
+            self.screw_mode = BACK_DRIVEN if mode == DRIVING else DRIVING
+            self.screw_mode_switches += 1
+            self._against_ticks = 0
 
     def reset(self, state: list[float] | None = None) -> None:
         """Back to rest (or to a given 5-state vector); time back to zero.
@@ -111,6 +244,17 @@ class Plant:
         self.theta_rest_rad = self.x[2] if self.params.air_gap_enabled else 0.0
         self.steps = 0
         self._clamp_force_n = self._force_at(self.x[0])
+        p = self.params
+        self._thermal = friction.PadThermal(p.pad_heat_capacity_j_per_k, p.pad_thermal_resistance_k_per_w,
+                                            p.pad_heat_share, p.ambient_temp_c, self.dt_s
+                                            ) if p.pad_thermal_enabled else None
+        self.pad_temp_c = p.ambient_temp_c
+        self.screw_mode = DRIVING
+        self.screw_mode_switches = 0
+        self._against_ticks = 0
+        self.self_locked = False
+        self._grid_cache: dict[tuple, _Discrete] = {}
+        self.mu = self.friction_now(0.0) if self._friction_varies else self._mu
 
     @property
     def time_s(self) -> float:

@@ -13,7 +13,7 @@ import pytest
 
 from ewbd.config import load_config
 from ewbd.controller import PID, BatchPID
-from ewbd.engine import _SIGNALS, simulate, simulate_batch
+from ewbd.engine import BATCH_SIGNALS, simulate, simulate_batch
 from ewbd.profiles import Profile, parse_profile
 from sim_backend.model import PlantValues
 from sim_backend.plant import BatchPlant, Plant
@@ -60,14 +60,14 @@ def test_every_sample_equals_the_scalar_engine(seed):
     shared, per = _case(seed)
     config, _ = load_config(None, shared)
     profile = PROFILE
-    batch = simulate_batch(config, profile, SAMPLES, signals=_SIGNALS,
+    batch = simulate_batch(config, profile, SAMPLES, signals=BATCH_SIGNALS,
                            **{sec: {k: np.array(v, dtype=object if isinstance(v[0], str) else None)
                                     for k, v in keys.items()} for sec, keys in per.items()})
     saturated = 0
     for i in range(SAMPLES):
         one = simulate(load_config(None, shared + _sample_sets(per, i))[0], profile)
         assert np.array_equal(batch.t_s, one.t_s) and np.array_equal(batch.setpoint_n, one.setpoint_n)
-        for name in _SIGNALS[2:]:
+        for name in BATCH_SIGNALS[2:]:
             ref, got = getattr(one, name).astype(float), getattr(batch, name)[i].astype(float)
             span = max(float(np.ptp(ref)), 1e-12)
             assert np.max(np.abs(got - ref)) <= TOLERANCE * span, (seed, i, name)

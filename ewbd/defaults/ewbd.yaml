@@ -22,6 +22,29 @@ plant:
   air_gap_enabled: false         # extension: 0.5 mm gap before pad contact, lift-off on release
   air_gap_m: 0.0005
   mu_table: null                 # extension: [[t_s, mu], ...] friction over time, replaces mu
+  # extension: the screw's efficiency by direction (README: Plant extensions). Driving, the screw
+  # terms are divided by screw_efficiency (eta_f); back-driven, multiplied by eta_b from the geometry:
+  # tan(lambda) = lead_m / (pi d_m), eta_f = tan(lambda) / tan(lambda + phi), eta_b = tan(lambda - phi) / tan(lambda)
+  screw_efficiency_by_direction: false
+  screw_mean_diameter_m: 0.010   # d_m (a Tr12x3 screw): eta_b = 0.419 at eta_f 0.63
+  screw_mode_switch_ticks: 3     # the mode switches once the power through the screw has kept the
+  screw_mode_switch_speed_radps: 1.0  #   other sign this many steps and |omega_m| exceeds this
+  # extension: pad friction that moves, mu = mu_base(t) f_T(T) f_wet(t) s(omega_disc) (README: Plant extensions)
+  pad_thermal_enabled: false     # lumped pad: C dT/dt = s_pad P - (T - T_amb)/R, P = 2 mu F_c omega_disc r_eff
+  pad_heat_capacity_j_per_k: 500.0    # C
+  pad_thermal_resistance_k_per_w: 2.0  # R, pad to ambient (R C = 1000 s)
+  pad_heat_share: 0.05           # s_pad: most of the heat goes into the disc
+  pad_effective_radius_m: 0.11   # r_eff
+  ambient_temp_c: 25.0           # T_amb, and the pad at rest
+  mu_ref_temp_c: 25.0            # T_ref: f_T = 1 + k_T (T - T_ref)
+  mu_temp_coeff_per_k: 0.001     # k_T
+  mu_fade_temp_c: null           # T_fade: beyond it f_T falls by mu_fade_coeff_per_k per K (null: no fade)
+  mu_fade_coeff_per_k: 0.002
+  wet_table: null                # [[t_s, f_wet], ...] (water: f_wet < 1); null: dry
+  mu_low_speed_radps: null       # omega_s of s = tanh(omega_disc / omega_s); null: off (s = 1)
+
+rig:                             # the rig around the brake: config-only on the rig today (the model plant uses it)
+  disc_speed_radps: 0.0          # a constant or [[t_s, radps], ...]; heats the pad (plant.pad_thermal_enabled)
 
 sensors:
   encoder_counts_per_rev: 4096

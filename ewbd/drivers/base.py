@@ -11,7 +11,7 @@ from typing import ClassVar, NamedTuple
 
 from firmware_protocol import DriverState  # the driver's own state, from the DBC's value table
 
-__all__ = ["BACKENDS", "DriverHealth", "DriverState", "MotorDriver", "TelemetrySample", "register"]
+__all__ = ["BACKENDS", "BackendFault", "DriverHealth", "DriverState", "MotorDriver", "TelemetrySample", "register"]
 
 
 class TelemetrySample:
@@ -34,6 +34,15 @@ class TelemetrySample:
 
     def __repr__(self) -> str:
         return ("TelemetrySample(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in self.__slots__) + ")")
+
+
+class BackendFault(Exception):
+    """A backend's own detection that ends the run in the safe state (raised by ``read``): ``kind``
+    names the fault as the safety layer's detections are named, ``cause`` says what happened."""
+
+    def __init__(self, kind: str, cause: str):
+        super().__init__(f"{kind}: {cause}")
+        self.kind, self.cause = kind, cause
 
 
 class DriverHealth(NamedTuple):
@@ -78,7 +87,8 @@ class MotorDriver(ABC):
 
     @abstractmethod
     def read(self, now_s: float) -> TelemetrySample | None:
-        """The read phase: the newest telemetry as of ``now_s`` (loop clock), or None if none yet."""
+        """The read phase: the newest telemetry as of ``now_s`` (loop clock), or None if none yet.
+        Raises ``BackendFault`` when the backend itself detects a fault that ends the run."""
 
     @abstractmethod
     def sample_age_s(self, now_s: float) -> float:

@@ -9,8 +9,8 @@ fault for it: it is the plant, not the driver's state machine).
 """
 from __future__ import annotations
 
-from ewbd.drivers.base import DriverHealth, DriverState, MotorDriver, TelemetrySample, register
-from sim_backend.plant import Plant, PlantState
+from ewbd.drivers.base import BackendFault, DriverHealth, DriverState, MotorDriver, TelemetrySample, register
+from sim_backend.plant import Plant, PlantSelfLocked, PlantState
 from sim_backend.sensors import Sensors
 
 # read once: an enum member's lookup and a NamedTuple's Python-level __new__ cost more than the
@@ -28,7 +28,7 @@ class ModelDriver(MotorDriver):
 
     def __init__(self, config, **_ignored):
         self.config = config
-        self.plant = Plant(config.plant, config.dt_s)
+        self.plant = Plant(config.plant, config.dt_s, config.rig)
         self.sensors = Sensors(config.sensors)
         self._dt = config.dt_s
         self._voltage = 0.0
@@ -69,12 +69,15 @@ class ModelDriver(MotorDriver):
         n = int((now_s - t0) / self._dt + 1e-6) - steps
         enabled = self._enabled
         u = self._voltage if enabled else 0.0
-        if n == 1 and steps - self._cmd_step < self._hold_steps:
-            force = plant.step(u)
-        else:  # a stall: the held command for at most the watchdog's time, then 0 V
-            for _ in range(n):
-                plant.step(u if plant.steps - self._cmd_step < self._hold_steps else 0.0)
-            force = plant.force_n
+        try:
+            if n == 1 and steps - self._cmd_step < self._hold_steps:
+                force = plant.step(u)
+            else:  # a stall: the held command for at most the watchdog's time, then 0 V
+                for _ in range(n):
+                    plant.step(u if plant.steps - self._cmd_step < self._hold_steps else 0.0)
+                force = plant.force_n
+        except PlantSelfLocked as exc:  # the plant's friction reached tan(alpha): the run ends here
+            raise BackendFault("plant_self_locked", str(exc)) from exc
         x = plant.x
         current, counts, angle, force = self.sensors.read(x[2] - plant.theta_rest_rad, x[4], force)
         t = self._last_sample_time = t0 + plant.steps * self._dt  # on the loop's clock

@@ -18,7 +18,7 @@ from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from ewbd.drivers.base import DriverHealth, TelemetrySample
+from ewbd.drivers.base import BackendFault, DriverHealth, TelemetrySample
 from ewbd.events import Level
 from ewbd.loop.arm_gate import ArmGate
 from ewbd.loop.clock import Clock, Deadlines
@@ -418,6 +418,9 @@ class LoopRunner:
         ends the run."""
         try:
             return self.cycle.read(now_s), self.driver.health(now_s)
+        except BackendFault as exc:  # the backend's own detection (the model plant self-locked)
+            self._fault(now_s, exc.kind, exc.cause)
+            raise _EndOfRun from exc
         except Exception as exc:  # noqa: BLE001  the backend is gone: safe state, end of run
             self._fault(now_s, "backend", f"driver read failed: {exc}")
             raise _EndOfRun from exc
