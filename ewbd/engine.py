@@ -53,7 +53,7 @@ class SimResult:
     i_m_a: np.ndarray
     clamp_force_n: np.ndarray
     pad_temp_c: np.ndarray         # the plant's pad temperature and friction (the friction model;
-    mu: np.ndarray                 #   constant without it)
+    plant_mu: np.ndarray           #   constant without it)
     screw_back_driven: np.ndarray  # the screw's mode (screw efficiency by direction; False without it)
     fault: str | None = None       # what ended the run early (the plant self-locked); None: it ran to its end
 
@@ -97,7 +97,7 @@ def simulate(config: EwbdConfig, profile: Profile, duration_s: float | None = No
 
 
 #: signals of the plant's extensions, which the batched engine does not model (PlantValues refuses them)
-_SCALAR_ONLY = ("pad_temp_c", "mu", "screw_back_driven")
+_SCALAR_ONLY = ("pad_temp_c", "plant_mu", "screw_back_driven")
 #: what ``simulate_batch`` can record
 BATCH_SIGNALS = tuple(s for s in _SIGNALS if s not in _SCALAR_ONLY)
 
