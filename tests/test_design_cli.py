@@ -83,3 +83,18 @@ def test_protocol_bus_load_command(capsys):
     assert main(["protocol", "--bus-load", "--rate", "200"]) == 0
     assert "5.95%" in capsys.readouterr().out
     assert main(["protocol", "--rate", "0"]) == 2
+
+
+def test_the_screw_efficiencies_by_direction_from_the_geometry(capsys):
+    """eta_b of a Tr12x3-like screw (lead 3 mm, mean diameter 10 mm) at eta_f 0.63, by hand:
+    tan(lambda) = 0.003 / (pi 0.010) = 0.095493, lambda = 5.4548 deg; tan(lambda + phi) = 0.095493 / 0.63
+    = 0.151576, lambda + phi = 8.6191 deg, phi = 3.1643 deg; eta_b = tan(2.2905 deg) / 0.095493 = 0.41887."""
+    d = _design_json(capsys)
+    assert d["screw_lead_angle_deg"] == pytest.approx(5.4548, abs=1e-4)
+    assert d["screw_efficiency_driving"] == 0.63
+    assert d["screw_efficiency_back_driven"] == pytest.approx(0.41887, abs=1e-5)
+    assert d["screw_efficiency_by_direction"] is False
+    d = _design_json(capsys, "--set", "plant.screw_efficiency=0.45")  # a self-locking screw: shown, not modelled
+    assert d["screw_efficiency_back_driven"] < 0
+    assert main(["design", "--set", "plant.screw_efficiency=0.45"]) == 0
+    assert "the screw self-locks" in capsys.readouterr().out

@@ -7,6 +7,7 @@ import numpy as np
 
 from ewbd.config import EwbdConfig
 from sim_backend.model import continuous_model
+from sim_backend.friction import back_driven_efficiency, lead_angle_rad
 from sim_backend.params import brake_factor
 
 
@@ -21,6 +22,7 @@ def sizing(config: EwbdConfig, braking_force_n: float | None = None) -> dict:
     motor_force = fb / c
     torque = motor_force * (1.0 / d.sizing_gear_ratio) * p.lead_m / (2 * math.pi * d.sizing_efficiency)
     rpm_screw = 60.0 * d.travel_m / (p.lead_m * d.apply_time_s * t)
+    eta_b = back_driven_efficiency(p.screw_efficiency, p.lead_m, p.screw_mean_diameter_m)
     m = continuous_model(p)
     eig = m.eigenvalues()
     eig = eig[np.lexsort((eig.imag, eig.real))]
@@ -41,6 +43,11 @@ def sizing(config: EwbdConfig, braking_force_n: float | None = None) -> dict:
         "sizing_gear_ratio": d.sizing_gear_ratio,
         "target_rpm": rpm_screw,
         "target_motor_rpm": rpm_screw * p.gear_ratio,
+        # the screw by direction (sim_backend/friction.py): from its geometry whether or not the plant uses it
+        "screw_lead_angle_deg": math.degrees(lead_angle_rad(p.lead_m, p.screw_mean_diameter_m)),
+        "screw_efficiency_driving": p.screw_efficiency,
+        "screw_efficiency_back_driven": eta_b,
+        "screw_efficiency_by_direction": p.screw_efficiency_by_direction,
         "A": m.A.tolist(),
         "B": m.B.tolist(),
         "C": m.C.tolist(),
@@ -70,6 +77,12 @@ def format_sizing(s: dict) -> str:
         f"  screw torque T               {s['screw_torque_nm']:12.4f} N m (eta = {s['sizing_efficiency']:g}, N_a = 1/{s['sizing_gear_ratio']:g})",
         f"  target speed at the screw    {s['target_rpm']:12.1f} rpm",
         f"  target speed at the motor    {s['target_motor_rpm']:12.1f} rpm",
+        f"  screw lead angle             {s['screw_lead_angle_deg']:12.3f} deg (lead / (pi d_m))",
+        f"  screw efficiency driving     {s['screw_efficiency_driving']:12.4f}",
+        f"  screw efficiency back-driven {s['screw_efficiency_back_driven']:12.4f}  "
+        + ("(<= 0: the screw self-locks, 0 V would not release)" if s["screw_efficiency_back_driven"] <= 0
+           else "(the plant uses it: plant.screw_efficiency_by_direction)" if s["screw_efficiency_by_direction"]
+           else "(from the geometry; the plant uses eta_f both ways)"),
         "continuous plant model (x = [x_w, v_w, theta_m, omega_m, i_m], u = V_m, y = F_c):",
         _matrix("A", s["A"]), _matrix("B", s["B"]), _matrix("C", s["C"]), _matrix("D", s["D"]),
         "  eigenvalues (rad/s):", eig,
