@@ -192,6 +192,12 @@ def format_summary(summary: dict) -> str:
              + "; on exit 0 V commanded, then the output disabled",
              f"  ended: {lp['ended']}" + (f" (it had not armed: {lp['never_armed']})"
                                           if lp["never_armed"] and not lp["ended"].startswith("never armed") else "")]
+    plant = summary.get("driver", {}).get("plant")
+    if plant:  # the model plant's extensions (ModelDriver.counters)
+        parts = ([f"screw mode switches {plant['screw_mode_switches']} (ended {plant['screw_mode']})"]
+                 if "screw_mode_switches" in plant else [])
+        parts += [f"pad {plant['pad_temp_c']:.1f} C, plant mu {plant['plant_mu']:.4f} at the end"] if "pad_temp_c" in plant else []
+        lines.append("  plant: " + "; ".join(parts))
     lg = summary.get("logger")
     if lg:
         lines.append(f"  log: {summary['log']}: {lg['ticks_logged']} ticks, {lg['bytes_written']} bytes, "

@@ -14,8 +14,12 @@ from collections.abc import Callable
 #: plant's mu is rounded to a multiple of this for its discretization, so that a mu that moves
 #: every tick costs one matrix exponential per grid point visited, not one per tick
 MU_GRID = 1e-4
-#: discretizations kept (least recently used dropped): a heating run visits ~1000 grid points
-#: once each in order, so only the neighbours of the current mu are ever asked for again
+#: grid points discretized together, in one stacked matrix exponential (aligned blocks of the
+#: grid): one call for 32 points costs about what one point alone does
+MU_BLOCK = 32
+#: blocks kept, and the points' stepping closures kept (least recently used dropped): a heating
+#: run visits its ~1000 grid points about once each, in order
+MU_BLOCK_CACHE = 8
 MU_CACHE_SIZE = 64
 
 DRIVING, BACK_DRIVEN = 0, 1

@@ -10,6 +10,7 @@ fault for it: it is the plant, not the driver's state machine).
 from __future__ import annotations
 
 from ewbd.drivers.base import BackendFault, DriverHealth, DriverState, MotorDriver, TelemetrySample, register
+from sim_backend.friction import MODE_NAMES
 from sim_backend.plant import Plant, PlantSelfLocked, PlantState
 from sim_backend.sensors import Sensors
 
@@ -98,6 +99,21 @@ class ModelDriver(MotorDriver):
             return _new_tuple(DriverHealth, (_INF, 0.0, 0, "ok"))
         age = now_s - last
         return _new_tuple(DriverHealth, (age if age > 0.0 else 0.0, 0.0, 0, "ok"))
+
+    def counters(self) -> dict:
+        """With the plant's extensions on, where they ended: the screw's mode switches and mode, the
+        pad temperature and the plant's mu (the run's summary; the log has every tick)."""
+        plant, p = self.plant, self.config.plant
+        if not p.extensions_on:
+            return {}
+        out: dict = {}
+        if p.screw_efficiency_by_direction:
+            out["screw_mode_switches"] = plant.screw_mode_switches
+            out["screw_mode"] = MODE_NAMES[plant.screw_mode]
+        if p.friction_varies:
+            out["pad_temp_c"] = plant.pad_temp_c
+            out["plant_mu"] = plant.mu
+        return {"plant": out}
 
     def plant_state(self) -> PlantState:
         return self.plant.state
