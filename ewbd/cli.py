@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from ewbd.errors import EwbdError
+from ewbd.errors import EwbdError, RunFaulted
 from ewbd.loop.stop_signals import EarlySignals
 
 
@@ -79,10 +79,13 @@ def cmd_simulate(args) -> int:
     steps = metrics_of_result(result)
     if args.json:
         print(json.dumps({"profile": profile.name, "rate_hz": config.loop.rate_hz,
-                          "duration_s": float(result.t_s[-1]), "steps": [s.as_dict() for s in steps]}, indent=2))
+                          "duration_s": float(result.t_s[-1]), "steps": [s.as_dict() for s in steps],
+                          "fault": result.fault, "fault_cause": result.fault_cause}, indent=2))
     else:
         print(f"profile {profile.name}, {config.loop.rate_hz:g} Hz, {result.t_s[-1]:.3f} s simulated")
         print(format_table(steps))
+    if result.fault is not None:  # the plant self-locked: the run ended there, as `ewbd run` ends in a fault
+        raise RunFaulted(f"simulation ended early: {result.fault}: {result.fault_cause}")
     return 0
 
 
@@ -127,7 +130,7 @@ def cmd_run(args, early: EarlySignals | None = None) -> int:
         from ewbd.mcaplog import start_ahead
         start_ahead()
     from ewbd import daemon
-    from ewbd.errors import NeverArmed, RunFaulted
+    from ewbd.errors import NeverArmed
     from ewbd.programmes import parse_programme
     config, raw = _load(args, _rate(args))
     profile = parse_programme(args.profile)

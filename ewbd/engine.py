@@ -55,10 +55,11 @@ class SimResult:
     pad_temp_c: np.ndarray         # the plant's pad temperature and friction (the friction model;
     plant_mu: np.ndarray           #   constant without it)
     screw_back_driven: np.ndarray  # the screw's mode (screw efficiency by direction; False without it)
-    fault: str | None = None       # what ended the run early (the plant self-locked); None: it ran to its end
+    fault: str | None = None       # what ended the run early (plant_self_locked); None: it ran to its end
+    fault_cause: str | None = None  # the fault's one-line cause
 
 
-_SIGNALS = [f.name for f in fields(SimResult)][1:-1]
+_SIGNALS = [f.name for f in fields(SimResult) if f.name not in ("rate_hz", "fault", "fault_cause")]
 
 
 def simulate(config: EwbdConfig, profile: Profile, duration_s: float | None = None) -> SimResult:
@@ -76,7 +77,7 @@ def simulate(config: EwbdConfig, profile: Profile, duration_s: float | None = No
     tick = cycle.tick
     rows = []
     append = rows.append
-    fault = None
+    fault = cause = None
     try:
         for k in range(ticks):
             t = k * dt
@@ -87,13 +88,13 @@ def simulate(config: EwbdConfig, profile: Profile, duration_s: float | None = No
                     x[0], x[1], x[2] - plant.theta_rest_rad, x[3], x[4], plant.force_n,
                     plant.pad_temp_c, plant.mu, plant.screw_mode))
     except BackendFault as exc:  # the plant self-locked: the run ends at the last whole tick
-        fault = exc.kind
+        fault, cause = exc.kind, exc.cause
     cols = np.array(rows, dtype=float).reshape(-1, len(_SIGNALS)).T
     data = dict(zip(_SIGNALS, cols))
     data["encoder_counts"] = data["encoder_counts"].astype(np.int64)
     data["saturated"] = data["saturated"].astype(bool)
     data["screw_back_driven"] = data["screw_back_driven"].astype(bool)
-    return SimResult(rate_hz=config.loop.rate_hz, **data, fault=fault)
+    return SimResult(rate_hz=config.loop.rate_hz, **data, fault=fault, fault_cause=cause)
 
 
 #: signals of the plant's extensions, which the batched engine does not model (PlantValues refuses them)
