@@ -2,7 +2,7 @@
 
 Exit statuses (documented in the README):
     0  success (`ewbd run`: the programme ran to its end, --duration elapsed, or SIGINT/SIGTERM)
-    1  the run ended in a fault (safe state reached)
+    1  the run ended in a fault (safe state reached); `ewbd simulate`: the model plant self-locked
     2  bad input: configuration, profile, path, design that self-locks, missing CAN interface
     3  runtime failure outside the loop (backend lost, writer failed)
     4  `ewbd run` never armed: its programme never ran (the driver refused, or the loop was not on time)
