@@ -166,6 +166,9 @@ def test_write_saves_a_loadable_snippet_and_refuses_to_overwrite(tmp_path):
     (["--mu", "0.35", "0.46"], "self-locks"),
     (["--set", "tuning.mu=[]"], "tuning.mu"),
     (["--mu", "0.35", "--set", "tuning.max_rise_time_s=0.02", *QUICK], "cannot be met"),
+    (["--set", "plant.pad_thermal_enabled=true"], "plant.pad_thermal_enabled is on"),
+    (["--set", "plant.screw_efficiency_by_direction=true", "--robust-monte-carlo", "10"],
+     "tunes on the linear model"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle):
     r = _ewbd("tune", *args)

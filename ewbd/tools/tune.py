@@ -641,6 +641,10 @@ def cmd_tune(args) -> int:
     if args.structure:
         extra.append(f"tuning.structure={args.structure}")
     config, _ = load_config(args.config, list(args.overrides) + extra)
+    if config.plant.extensions_on:  # the batched engine and the margins are the linear model's
+        raise ConfigError(f"ewbd tune tunes on the linear model (the batched engine, the sampled loop's margins): "
+                          f"plant.{config.plant.extensions_on[0]} is on; tune without it, then check the gains on "
+                          "the extended plant with `ewbd robustness` or `ewbd run --fast`")
     if args.robust_monte_carlo is not None:
         return _cmd_tune_for_yield(args, config)
     scenarios = scenarios_of(config, args.mu, args.geometry)
