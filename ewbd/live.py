@@ -44,7 +44,7 @@ from pathlib import Path
 from ewbd.errors import EwbdError
 from ewbd.mcaplog.live_forward import KIND_EVENT, KIND_TICKS, MAX_DATAGRAM
 
-#: the live process's receive buffer: ~1 s of ticks at 1 kHz with the plant (202 B per tick)
+#: the live process's receive buffer: ~1 s of ticks at 1 kHz with the plant (251 B per tick, records.TICK_SIZE)
 RECV_BUFFER_BYTES = 256 * 1024
 #: foxglove-sdk's per-client backlog (messages): ~0.25 s of the four tick topics at 1 kHz
 CLIENT_BACKLOG_MESSAGES = 1024

@@ -15,19 +15,27 @@ from typing import NamedTuple
 import numpy as np
 
 from sim_backend import friction
-from sim_backend.friction import BACK_DRIVEN, DRIVING, MU_CACHE_SIZE, MU_GRID, friction_power_w
+from sim_backend.friction import (BACK_DRIVEN, DRIVING, MU_BLOCK, MU_BLOCK_CACHE, MU_CACHE_SIZE, MU_GRID,
+                                  friction_power_w)
 from sim_backend.model import PlantValues, continuous_model, zoh, zoh_stack
 from sim_backend.params import PlantParams, RigParams
 from sim_backend.table import piecewise_linear
 
 
 class PlantState(NamedTuple):
+    """The true state (the 5 states, theta_m from rest), the clamping force, and the friction
+    model's and the screw's own state: the pad temperature (``ambient_temp_c`` without the
+    thermal model), the plant's mu (``plant.mu`` or ``mu_table`` without the friction model) and
+    whether the screw is back-driven (False without screw efficiency by direction)."""
     x_w_m: float
     v_w_mps: float
     theta_m_rad: float
     omega_m_radps: float
     i_m_a: float
     clamp_force_n: float
+    pad_temp_c: float
+    plant_mu: float
+    screw_back_driven: bool
 
 
 def _stepper(ad: tuple[float, ...], bd: tuple[float, ...]) -> Callable[[list[float], float], list[float]]:
@@ -66,6 +74,16 @@ class _Discrete:
 
     def __init__(self, params: PlantParams, dt_s: float, mu: float, in_contact: bool, eta: float | None = None):
         ad, bd = zoh(continuous_model(params, mu=mu, in_contact=in_contact, eta=eta), dt_s)
+        self._bind(ad, bd)
+
+    @classmethod
+    def of(cls, ad: np.ndarray, bd: np.ndarray) -> "_Discrete":
+        """From matrices already discretized (a block of the mu grid)."""
+        d = cls.__new__(cls)
+        d._bind(ad, bd)
+        return d
+
+    def _bind(self, ad: np.ndarray, bd: np.ndarray) -> None:
         self.ad = tuple(float(v) for v in ad.ravel())
         self.bd = tuple(float(v) for v in bd.ravel())
         self.advance = _stepper(self.ad, self.bd)
@@ -133,17 +151,36 @@ class Plant:
         return d
 
     def _discrete_on_grid(self, j: int, in_contact: bool, mode: int) -> _Discrete:
-        """The discretization at mu = j MU_GRID, least recently used dropped beyond MU_CACHE_SIZE."""
-        cache = self._grid_cache
+        """The discretization at mu = j MU_GRID: from its block of the grid (``_grid_block``), its
+        closure kept in a least-recently-used cache of MU_CACHE_SIZE."""
         key = (j, in_contact, mode)
-        d = cache.get(key)
+        if key == self._last_key:  # most steps: the same point as the last one
+            return self._last_discrete
+        cache = self._grid_cache
+        d = cache.pop(key, None)
         if d is None:
             if len(cache) >= MU_CACHE_SIZE:
                 del cache[next(iter(cache))]
-            d = cache[key] = _Discrete(self.params, self.dt_s, j * MU_GRID, in_contact, self.etas[mode])
-        else:
-            cache[key] = cache.pop(key)  # most recently used last
+            ad, bd = self._grid_block(j // MU_BLOCK, in_contact, mode)
+            d = _Discrete.of(ad[j % MU_BLOCK], bd[j % MU_BLOCK])
+        cache[key] = d  # most recently used last
+        self._last_key, self._last_discrete = key, d
         return d
+
+    def _grid_block(self, block: int, in_contact: bool, mode: int) -> tuple[np.ndarray, np.ndarray]:
+        """Ad, Bd of the MU_BLOCK grid points from mu = block MU_BLOCK MU_GRID on, in one stacked
+        discretization (each matrix as it is alone: continuous_model and zoh_stack), blocks kept LRU."""
+        key = (block, in_contact, mode)
+        blocks = self._grid_blocks
+        found = blocks.pop(key, None)
+        if found is None:
+            if len(blocks) >= MU_BLOCK_CACHE:
+                del blocks[next(iter(blocks))]
+            mus = np.arange(block * MU_BLOCK, (block + 1) * MU_BLOCK) * MU_GRID
+            model = continuous_model(self.params, mu=mus, in_contact=in_contact, eta=self.etas[mode])
+            found = zoh_stack(model.A, model.B, self.dt_s)
+        blocks[key] = found
+        return found
 
     def friction_now(self, t_s: float) -> float:
         """The plant's mu at ``t_s`` with the current pad temperature (the friction model, step 1)."""
@@ -254,6 +291,9 @@ class Plant:
         self._against_ticks = 0
         self.self_locked = False
         self._grid_cache: dict[tuple, _Discrete] = {}
+        self._grid_blocks: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._last_key: tuple | None = None
+        self._last_discrete: _Discrete | None = None
         self.mu = self.friction_now(0.0) if self._friction_varies else self._mu
 
     @property
@@ -274,14 +314,15 @@ class Plant:
         """The true state; theta_m counted from rest."""
         x0, x1, x2, x3, x4 = self.x
         # tuple.__new__ as PlantState._make does: the NamedTuple's own __new__ is a Python call
-        return _new_tuple(PlantState, (x0, x1, x2 - self.theta_rest_rad, x3, x4, self._clamp_force_n))
+        return _new_tuple(PlantState, (x0, x1, x2 - self.theta_rest_rad, x3, x4, self._clamp_force_n,
+                                       self.pad_temp_c, self.mu, self.screw_mode == BACK_DRIVEN))
 
     def step(self, voltage_v: float) -> float:
         """Apply ``voltage_v`` for one period; return the clamping force at the end of it."""
         if self._mu_varies:
             mu = piecewise_linear(*self._mu_table, self.time_s)
             if mu != self._mu:
-                self._mu = mu
+                self._mu = self.mu = mu
                 self._contact = self._discrete(mu, True)
                 if self._free is not None:
                     self._free = self._discrete(mu, False)

@@ -60,3 +60,15 @@ def test_every_panel_path_is_in_a_daemon_log_read_by_mcap_core(tmp_path):
         assert topic in topics and topics[topic]["count"] > 0, (p, sorted(topics))
         if field:
             assert field in topics[topic]["fields"], (p, topics[topic]["fields"])
+
+
+def test_the_plant_friction_model_is_plotted_beside_the_schedulers_estimate():
+    """Issue 23: the pad temperature in a plot, the plant's mu in one with the gain scheduler's
+    mu_estimate, and the screw's mode as an indicator (all of the model backend's /ewb/plant)."""
+    from ewbd.tools.layout import _panels
+    panels = list(_panels(json.loads(LAYOUT_FILE.read_text())))
+    plots = [{s["value"] for s in p["config"]["paths"]} for p in panels if p["panelType"] == "Plot"]
+    assert {"/ewb/plant.pad_temp_c"} in plots
+    assert {"/ewb/plant.plant_mu", "/ewb/control.mu_estimate"} in plots
+    indicators = [p["config"]["path"] for p in panels if p["panelType"] == "Indicator"]
+    assert "/ewb/plant.screw_back_driven" in indicators

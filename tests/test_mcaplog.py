@@ -29,7 +29,8 @@ TOPIC_FIELDS = {
     "/ewb/control": ["setpoint_n", "error_n", "voltage_cmd_v", "p_term_v", "i_term_v", "d_term_v", "saturated",
                      "command_alive_counter", "loop_state", "output_enabled", "mu_estimate"],
     "/ewb/loop": ["tick", "lateness_us", "compute_us", "overruns"],
-    "/ewb/plant": ["x_w_m", "v_w_mps", "theta_m_rad", "omega_m_radps", "i_m_a", "clamp_force_n"],
+    "/ewb/plant": ["x_w_m", "v_w_mps", "theta_m_rad", "omega_m_radps", "i_m_a", "clamp_force_n", "pad_temp_c",
+                   "plant_mu", "screw_back_driven"],
 }
 T0 = 1_700_000_000_000_000_000
 
@@ -44,6 +45,7 @@ def make_tick(i: int, t0: int = T0) -> tuple:
         i % 5 == 0, 12.25 + (i % 7), 33.0, i // 100, i % 16, (i + 3) % 16, i % 3, (37 * i) % 512, 50.0 * s,
         i % 3, i % 4 != 0, 0.35 + 1e-4 * s,
         1e-4 * s, -2e-3, 0.5 + i, 10.0, 1.2 - s, 0.0 if i % 11 == 0 else -1e-310,
+        25.0 + 1e-3 * i, 0.35 + 0.01 * s, i % 7 == 3,
     )
 
 
@@ -60,7 +62,8 @@ def logger(path, **kw) -> McapLogger:
 
 def test_tick_fields_and_struct():
     assert TICK_FIELDS[:3] == ("tick", "log_time_ns", "sample_time_ns")
-    assert len(TICK_FIELDS) == 31 and TICK_FIELDS[-1] == "clamp_force_n"
+    assert len(TICK_FIELDS) == 34 and TICK_FIELDS[-4:] == ("clamp_force_n", "pad_temp_c", "plant_mu",
+                                                           "screw_back_driven")
     t = make_tick(3)
     assert TICK_STRUCT.unpack(TICK_STRUCT.pack(*t)) == t
 
@@ -153,6 +156,11 @@ def test_round_trip(tmp_path, monkeypatch, public_api_only):
     assert math.isnan(tel["force_n"][7]) and data["/ewb/control"]["voltage_cmd_v"][8] == math.inf
     assert data["/ewb/plant"]["x_w_m"][9] == -math.inf
     assert data["/ewb/control"]["saturated"].dtype == bool
+    plant = data["/ewb/plant"]
+    np.testing.assert_array_equal(plant["pad_temp_c"], [t[FIELD_INDEX["pad_temp_c"]] for t in ticks])
+    np.testing.assert_array_equal(plant["plant_mu"], [t[FIELD_INDEX["plant_mu"]] for t in ticks])
+    assert plant["screw_back_driven"].dtype == bool
+    np.testing.assert_array_equal(plant["screw_back_driven"], [t[FIELD_INDEX["screw_back_driven"]] for t in ticks])
     assert len(data.events) == 4 and data.metadata["versions"]["ewbd"] == "0.1.0"
 
 

@@ -70,6 +70,7 @@ def _run(with_plant: bool, n_ticks: int = 300) -> list[dict]:
 @pytest.mark.parametrize("with_plant", [True, False])
 def test_what_a_run_logs_under_each_name_is_what_the_tick_had(with_plant):
     records = _run(with_plant)
+    plant = load_config()[0].plant
     ticks = records[:-1]  # the last one is the exit's safe-state record
     for k, rec in enumerate(ticks):
         v, s = rec["values"], rec["sample"]
@@ -87,7 +88,14 @@ def test_what_a_run_logs_under_each_name_is_what_the_tick_had(with_plant):
         assert v["lateness_us"] == 0.0 and v["overruns"] == 0  # a simulated clock is on time
         for name in PlantState._fields:
             got = v[name]
-            assert got == getattr(rec["plant"], name) if with_plant else math.isnan(got)
+            if with_plant:
+                assert got == getattr(rec["plant"], name)
+            elif name == "screw_back_driven":  # a bool: no NaN (no /ewb/plant is written without a plant)
+                assert got is False
+            else:
+                assert math.isnan(got)
+        if with_plant:  # everything off: the pad at ambient, mu the configured one, the screw driving
+            assert (v["pad_temp_c"], v["plant_mu"], v["screw_back_driven"]) == (plant.ambient_temp_c, plant.mu, False)
     armed = [r["values"] for r in ticks if r["values"]["output_enabled"]]
     assert armed and any(v["voltage_cmd_v"] != 0.0 for v in armed)
     assert all(v["p_term_v"] + v["i_term_v"] + v["d_term_v"] == pytest.approx(v["voltage_cmd_v"])

@@ -33,7 +33,8 @@ from sim_backend.plant import PlantState
 
 NAN = float("nan")
 EVENTS_KEPT = 1000
-_NO_PLANT = (NAN, NAN, NAN, NAN, NAN, NAN)
+#: the plant fields without a model backend, in PlantState's order: NaN (the screw's mode, a bool: False)
+_NO_PLANT = tuple(False if name == "screw_back_driven" else NAN for name in PlantState._fields)
 _STATE_CODE = {st: LOOP_STATE_CODES[st.value] for st in LoopState}
 _ARMED, _DISARMED = LoopState.ARMED, LoopState.DISARMED  # read every tick: an enum member's lookup costs ~0.1 us
 _STATS_CAPACITY = 1 << 20  # per-tick timing kept for percentiles (about 17 min at 1 kHz)

@@ -45,12 +45,15 @@ TICK_FIELDS: tuple[str, ...] = (
     "omega_m_radps",
     "i_m_a",
     "clamp_force_n",
+    "pad_temp_c",
+    "plant_mu",
+    "screw_back_driven",
 )
 
 INT_FIELDS = frozenset({"tick", "log_time_ns", "sample_time_ns", "encoder_counts", "overruns",
                         "telemetry_alive_counter", "command_alive_counter", "loop_state", "driver_state",
                         "fault_bits"})
-BOOL_FIELDS = frozenset({"saturated", "output_enabled"})
+BOOL_FIELDS = frozenset({"saturated", "output_enabled", "screw_back_driven"})
 FLOAT_FIELDS = tuple(f for f in TICK_FIELDS if f not in INT_FIELDS and f not in BOOL_FIELDS)
 
 
@@ -65,7 +68,7 @@ def _code(name: str) -> str:
 #: struct format: little endian, no padding.
 TICK_FORMAT = "<" + "".join(_code(f) for f in TICK_FIELDS)
 TICK_STRUCT = struct.Struct(TICK_FORMAT)
-TICK_SIZE = TICK_STRUCT.size  # 202 bytes
+TICK_SIZE = TICK_STRUCT.size  # 251 bytes
 
 _NP_CODE = {"q": "<i8", "?": "?", "d": "<f8"}
 #: numpy dtype with the same packed layout as TICK_STRUCT.

@@ -71,6 +71,9 @@ FIELD_TYPES: dict[str, str] = {
     "omega_m_radps": "float64",
     "i_m_a": "float64",
     "clamp_force_n": "float64",
+    "pad_temp_c": "float64",
+    "plant_mu": "float64",
+    "screw_back_driven": "bool",
 }
 
 _UNITS = {
@@ -103,6 +106,9 @@ _UNITS = {
     "omega_m_radps": "true motor speed [rad/s] (model backend)",
     "i_m_a": "true motor current [A] (model backend)",
     "clamp_force_n": "true clamp force [N] (model backend)",
+    "pad_temp_c": "pad temperature [C] (model backend; plant.ambient_temp_c without the thermal model)",
+    "plant_mu": "the plant's pad friction coefficient (model backend; plant.mu or mu_table without the friction model)",
+    "screw_back_driven": "screw back-driven (model backend; false: driving, always without efficiency by direction)",
 }
 
 
@@ -133,7 +139,8 @@ LOOP = TopicSpec("/ewb/loop", "ewb_msgs/msg/Loop", ("tick", "lateness_us", "comp
 PLANT = TopicSpec(
     "/ewb/plant",
     "ewb_msgs/msg/Plant",
-    ("x_w_m", "v_w_mps", "theta_m_rad", "omega_m_radps", "i_m_a", "clamp_force_n"),
+    ("x_w_m", "v_w_mps", "theta_m_rad", "omega_m_radps", "i_m_a", "clamp_force_n", "pad_temp_c", "plant_mu",
+     "screw_back_driven"),
     plant_only=True,
 )
 EVENTS_TOPIC = "/ewb/events"

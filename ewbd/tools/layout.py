@@ -97,8 +97,9 @@ def build_layout() -> fl.Layout:
 
 def _plots() -> fl.SplitContainer:
     """Force against setpoint, the voltage command with its limits and the PID terms, current,
-    encoder angle and motor speed from the encoder (the model's true states dotted), loop lateness
-    and compute time."""
+    encoder angle and motor speed from the encoder (the model's true states dotted), the model's
+    pad temperature and friction beside the gain scheduler's estimate, loop lateness and compute
+    time."""
     from ewbd.config import load_config
     ctl = load_config()[0].controller  # the default limits (the axis of the voltage plot)
     T, C, L, P = (schemas.TELEMETRY.topic, schemas.CONTROL.topic, schemas.LOOP.topic, schemas.PLANT.topic)
@@ -126,6 +127,13 @@ def _plots() -> fl.SplitContainer:
         _series(T, "motor_speed_radps", "from the encoder", "#5d4037"),
         _series(P, "omega_m_radps", "true speed (model)", "#bcaaa4", style="dotted"),
     ], "rad/s")
+    pad = _plot("Pad temperature (model)", [
+        _series(P, "pad_temp_c", "pad", "#d84315"),
+    ], "°C")
+    friction = _plot("Pad friction μ: the plant's and the gain scheduler's estimate", [
+        _series(P, "plant_mu", "plant μ (model)", "#6d4c41"),
+        _series(C, "mu_estimate", "μ estimate (scheduling)", "#00897b", style="dashed"),
+    ], "μ")
     timing = _plot("Loop timing", [
         _series(L, "lateness_us", "lateness", "#283593"),
         _series(L, "compute_us", "compute", "#f9a825"),
@@ -133,15 +141,16 @@ def _plots() -> fl.SplitContainer:
     return fl.SplitContainer(direction="column", items=[
         _item(force, 1.4), _item(voltage, 1.2), _item(current),
         _item(fl.SplitContainer(direction="row", items=[_item(angle), _item(speed)])),
+        _item(fl.SplitContainer(direction="row", items=[_item(pad), _item(friction)])),
         _item(timing, 0.8),
     ])
 
 
 def _side() -> fl.SplitContainer:
-    """The loop state, the output, the limit, the driver's state and fault bits as indicators, the
-    events log and the raw control message."""
+    """The loop state, the output, the limit, the driver's state and fault bits and the model's
+    screw mode as indicators, the events log and the raw control message."""
     from firmware_protocol import DriverState  # the DBC's value table: the driver's own state
-    T, C = schemas.TELEMETRY.topic, schemas.CONTROL.topic
+    T, C, P = schemas.TELEMETRY.topic, schemas.CONTROL.topic, schemas.PLANT.topic
     state = _indicator("Loop state", C, "loop_state",
                        [_rule(str(code), color, label) for code, color, label in _LOOP_STATE_RULES])
     output = _indicator("Driver output", C, "output_enabled",
@@ -153,12 +162,14 @@ def _side() -> fl.SplitContainer:
                         [_rule(str(int(st)), colors.get(st.name, "#616161"), f"DRIVER {st.name}") for st in DriverState])
     faults = _indicator("Driver fault bits", T, "fault_bits",
                         [_rule("0", "#2e7d32", "no fault bits"), _rule("0", "#c62828", "FAULT BITS SET", operator=">")])
+    screw = _indicator("Screw (model)", P, "screw_back_driven",
+                       [_rule("true", "#ef6c00", "BACK-DRIVEN"), _rule("false", "#455a64", "driving")])
     events = fl.LogPanel(title="Events", config=fl.LogConfig(topic_to_render=schemas.EVENTS_TOPIC, show_level=True,
                                                               show_name=True, show_time=True))
     return fl.SplitContainer(direction="column", items=[
         _item(_controls(), 0.9),
         _item(fl.SplitContainer(direction="row", items=[_item(state), _item(output), _item(limit)]), 0.25),
-        _item(fl.SplitContainer(direction="row", items=[_item(driver), _item(faults)]), 0.25),
+        _item(fl.SplitContainer(direction="row", items=[_item(driver), _item(faults), _item(screw)]), 0.25),
         _item(fl.ParametersPanel(title="Parameters (service.settable)"), 0.9),
         _item(events, 1.1),
         _item(fl.RawMessagesPanel(title="Control message", config=fl.RawMessagesConfig(topic_path=C)), 0.6),
