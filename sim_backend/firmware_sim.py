@@ -34,6 +34,11 @@ Faults (bits of DRV_Status ``Sts_Flt_*``):
 * EStop: PC_EStop with Active=1 (honoured even with a repeated counter: it is the
   safe direction), or the simulated hardware input (``hardware_estop``), which also
   sends DRV_EStop, repeated every GenMsgDelayTime while active.
+* Internal: a non-finite telemetry value, or the plant self-locked (``PlantSelfLocked``: its
+  friction reached tan(alpha), where the wedge holds its force at 0 V and the linear model ends).
+  A self-locked plant is stepped no more (its state, and so the telemetry, stay where it locked),
+  and PC_FaultReset does not clear the bit: its cause stays until the power-on ``reset``. The
+  daemon sees a driver fault (Sts_FaultActive) and reaches its safe state.
 
 Cmd_Mode COAST and BRAKE are both modelled as 0 V at the motor terminals (the plant
 has no open-circuit mode). Voltages are clamped to +-``max_voltage_v`` (12 V, the
@@ -47,7 +52,7 @@ from typing import Any
 from firmware_protocol import DRIVER_NODE, CrcError, DriverState, LengthError, get_protocol, wrap_counts
 from firmware_protocol.bus import FrameSender
 from firmware_protocol.codec import FAULT_MARKER
-from sim_backend.plant import Plant
+from sim_backend.plant import Plant, PlantSelfLocked
 from sim_backend.sensors import Sensors
 
 EVENT_RESYNC_S = 1.0
@@ -106,6 +111,7 @@ class FirmwareSim:
         self._next_status_s: float | None = None
         self._next_drv_estop_s: float | None = None
         self.hw_estop_active = False
+        self.plant_fault: str | None = None  # why the plant self-locked (PlantSelfLocked), None while it holds
         self.now_s = 0.0
         # counters
         self.rx_frames = self.commands = self.crc_errors = self.length_errors = 0
@@ -210,7 +216,7 @@ class FirmwareSim:
     def _fault_reset(self) -> None:
         """PC_FaultReset: the faults whose cause is gone cleared (a held hardware E-stop stays)."""
         self.fault_resets += 1
-        keep = self.bit["EStop"] if self.hw_estop_active else 0
+        keep = (self.bit["EStop"] if self.hw_estop_active else 0) | (self.bit["Internal"] if self.plant_fault else 0)
         self.faults &= keep
         self.reported = 0
         self.cmd_enable = False
@@ -276,8 +282,8 @@ class FirmwareSim:
             v = self.voltage_cmd_v
             u = -lim if v < -lim else lim if v > lim else v
         self.applied_v = u
-        for _ in range(max(1, periods)):
-            self.plant.step(u)
+        if self.plant_fault is None:
+            self._step_plant(u, periods)
         self.send_telemetry()
         if self._next_status_s is None or now_s >= self._next_status_s - 1e-9:
             self.send_status()
@@ -286,6 +292,17 @@ class FirmwareSim:
         if self.hw_estop_active and (self._next_drv_estop_s is None or now_s >= self._next_drv_estop_s):
             self._send("DRV_EStop", {"DrvEStop_Active": 1})
             self._next_drv_estop_s = now_s + self.estop_delay_s
+
+    def _step_plant(self, u: float, periods: int) -> None:
+        """The plant over ``periods`` (at least one); a self-locked plant latches Internal and stops
+        there (the model no longer holds beyond it)."""
+        try:
+            for _ in range(max(1, periods)):
+                self.plant.step(u)
+        except PlantSelfLocked as exc:
+            self.plant_fault = str(exc)
+            self.latch("Internal")
+            self.applied_v = 0.0
 
     def output_off(self) -> None:
         """Shut down: output off, one last telemetry + status saying so."""
@@ -300,4 +317,4 @@ class FirmwareSim:
         keys = ("rx_frames", "commands", "crc_errors", "length_errors", "counter_errors", "unknown_frames",
                 "error_frames", "telemetry_sent", "status_sent", "estops", "fault_resets")
         return {**{k: getattr(self, k) for k in keys}, "tx_frames": self.sender.tx_frames,
-                "tx_errors": self.sender.tx_errors}
+                "tx_errors": self.sender.tx_errors, "plant_self_locked": int(self.plant_fault is not None)}

@@ -375,3 +375,37 @@ def test_signal_stops_with_output_off_and_exit_0(sig):
     rest = proc.stderr.read()
     assert rc == 0, rest
     assert "stopped (" in rest and "telemetry_sent" in rest
+
+
+def test_a_self_locked_plant_latches_internal_and_is_stepped_no_more(rig):
+    # f_wet from 1 to 1.5 over 50 ms: mu = 0.35 f_wet reaches tan(24.5 deg) = 0.4557 at f_wet 1.302, t = 30.2 ms
+    pc, make = rig
+    sim = make(1000.0, "plant.wet_table=[[0.0, 1.0], [0.05, 1.5]]")
+    clk = Clock(sim)
+    for _ in range(29):
+        pc.cmd(3.0)
+        clk.run()
+    assert sim.state is DriverState.ARMED and sim.plant_fault is None and sim.faults == 0
+    for _ in range(5):                            # the step at t = 31 ms raises PlantSelfLocked: no crash
+        pc.cmd(3.0)
+        clk.run()
+    assert sim.plant_fault is not None and "reached tan(alpha)" in sim.plant_fault
+    assert sim.state is DriverState.FAULT and sim.faults == sim.bit["Internal"]
+    assert not sim.output_enabled and sim.applied_v == 0.0
+    locked_at, x = sim.plant.steps, list(sim.plant.x)
+    assert locked_at == 31                        # steps 0..30 taken, the 32nd refused at t = 31 ms
+    clk.run(20)
+    assert sim.plant.steps == locked_at and sim.plant.x == x   # not stepped beyond the model
+    frames = pc.frames()
+    tlm = [f.signals for f in frames if f.name == "DRV_Telemetry"]
+    st = [f.signals for f in frames if f.name == "DRV_Status"][-1]
+    assert tlm[-1]["Tlm_FaultActive"] == 1 and tlm[-1]["Tlm_OutputEnabled"] == 0
+    assert tlm[-1]["Tlm_ClampForce"] == tlm[-20]["Tlm_ClampForce"] > 10   # the locked wedge holds its force
+    assert st["Sts_Flt_Internal"] == 1 and st["Sts_FaultActive"] == 1 and st["Sts_DriverState"] == 2
+    pc.reset()                                    # the cause is still there: the bit stays
+    clk.run()
+    assert sim.faults == sim.bit["Internal"] and sim.state is DriverState.FAULT
+    assert sim.counters()["plant_self_locked"] == 1
+    sim.reset()                                   # power on: a new plant at rest
+    assert sim.plant_fault is None and sim.faults == 0 and sim.plant.steps == 0
+    assert sim.counters()["plant_self_locked"] == 0
