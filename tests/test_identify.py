@@ -283,16 +283,29 @@ FULL_PROFILE = "ident-steps:on_disc=1,amplitude_v=1,step_s=0.5,duration_s=6.5"
 FULL_TRUE = {"plant.caliper_stiffness_n_per_m": 40.0e6, "plant.screw_efficiency": 0.70}
 
 
+TAN_ALPHA = float(np.tan(np.radians(24.5)))
+
+
 def test_full_model_identifies_the_stiffness_in_contact(tmp_path):
     """A new calliper (K_cal -11 %) and a worn screw (eta 0.70): unipolar voltage steps with the pad
-    on the disc; the force follows the angle statically, the load spring is seen by the motor."""
+    on the disc; the force follows the angle statically, the load spring is seen by the motor. The
+    friction and the screw efficiency act on it through (tan alpha - mu)/eta alone: confounded, that
+    combination given (within 3 %: K_t = K_e costs 1.3 % on the reference motor), no number for either."""
     p = tmp_path / "full.mcap"
     record(p, FULL_PROFILE, NOISE + [f"{k}={v!r}" for k, v in FULL_TRUE.items()])
     res = identify_json(p, "--model", "full")
-    for key, want in FULL_TRUE.items():
-        e = res["estimates"][key]
-        print(f"full {key:<36} error {100 * (e['value'] / want - 1):+.3f} %  stderr {100 * e['stderr'] / e['value']:.3f} %")
-        assert e["value"] == pytest.approx(want, rel=0.03)
+    key = "plant.caliper_stiffness_n_per_m"
+    e = res["estimates"][key]
+    print(f"full {key:<36} error {100 * (e['value'] / FULL_TRUE[key] - 1):+.3f} %  stderr {100 * e['stderr'] / e['value']:.3f} %")
+    assert e["value"] == pytest.approx(FULL_TRUE[key], rel=0.03)
+    assert "plant.screw_efficiency" not in res["estimates"] and "plant.mu" not in res["estimates"]
+    [c] = res["confounded"]
+    want = (TAN_ALPHA - 0.35) / FULL_TRUE["plant.screw_efficiency"]
+    print(f"full {c['combination']:<36} error {100 * (c['value'] / want - 1):+.3f} %  stderr {100 * c['stderr'] / c['value']:.3f} %")
+    assert c["keys"] == ["plant.mu", "plant.screw_efficiency"] and c["combination"] == "(tan(alpha) - mu) / eta"
+    assert c["value"] == pytest.approx(want, rel=0.03) and c["exponent_of_eta"] == pytest.approx(-1.0, abs=1e-6)
+    rc, out, _ = ewbd("identify", str(p), "--model", "full")
+    assert rc == 0 and "plant.mu and plant.screw_efficiency: confounded" in out
     # the reference motor (K_t 0.0156 != K_e 0.0158): K_e within 5 %, J_m within 8 % under K_t = K_e
     assert res["estimates"]["plant.motor_back_emf_v_s_per_rad"]["value"] == pytest.approx(0.0158, rel=0.05)
     assert res["estimates"]["plant.motor_inertia_kg_m2"]["value"] == pytest.approx(7.094e-5, rel=0.08)
@@ -312,3 +325,99 @@ def test_on_disc_steps_are_bounded_by_the_force_limit(tmp_path):
     rc, _, err = ewbd("run", "--fast", "--profile", "ident-steps:on_disc=1,amplitude_v=2", "--log",
                       str(tmp_path / "x.mcap"))
     assert rc == 2 and "safety.max_force_n" in err and not (tmp_path / "x.mcap").exists(), err
+
+
+# ------------------------------------------------------------------ mu and eta (issue 23)
+#: a hot pad the config does not know about (mu 0.38, configured 0.35) on the worn screw
+HOT_TRUE = NOISE + ["plant.caliper_stiffness_n_per_m=40000000.0", "plant.screw_efficiency=0.7", "plant.mu=0.38"]
+HOT_PROFILE = "ident-steps:on_disc=1,amplitude_v=0.6,step_s=0.5,duration_s=6.5"  # 10,000 N at the top level
+
+
+def _rig(tmp_path, *lines: str) -> Path:
+    """The rig's config for `ewbd identify --config` (its geometry and screw; mu as shipped, 0.35)."""
+    cfg = tmp_path / "rig.yaml"
+    cfg.write_text("plant:\n" + "".join(f"  {ln}\n" for ln in lines))
+    return cfg
+
+
+def test_the_screw_by_direction_separates_mu_and_eta(tmp_path):
+    """With the screw's efficiency by direction, each release back-drives it: the motor sees the load
+    spring through (tan alpha - mu)/eta_f while applying and (tan alpha - mu) eta_b while releasing,
+    eta_b a known function of eta_f (the rig's lead and mean diameter). The fit then gives both: eta
+    within 1 % (J_m cancels in the ratio), mu within 0.005 (it inherits J_m's K_t = K_e assumption,
+    1.3 % of tan alpha - mu), though the rig's config says mu 0.35. Without the screw by direction in the
+    rig's config the same log is fitted with one spring, and mu and eta are confounded."""
+    p = tmp_path / "bd.mcap"
+    record(p, HOT_PROFILE, HOT_TRUE + ["plant.screw_efficiency_by_direction=true"])
+    res = identify_json(p, "--model", "full", "--config", str(_rig(tmp_path, "screw_efficiency_by_direction: true")))
+    mu, eta = res["estimates"]["plant.mu"], res["estimates"]["plant.screw_efficiency"]
+    print(f"by direction: mu {mu['value']:.4f} +- {mu['stderr']:.2g} (true 0.38), eta {eta['value']:.4f} +- "
+          f"{eta['stderr']:.2g} (true 0.70), VAF {res['vaf_pct']:.2f} %")
+    assert res["confounded"] == [] and eta["value"] == pytest.approx(0.70, rel=0.01)
+    assert mu["value"] == pytest.approx(0.38, abs=0.005) and 0 < mu["stderr"] < 0.01 and 0 < eta["stderr"] < 0.01
+    assert res["estimates"]["plant.caliper_stiffness_n_per_m"]["value"] == pytest.approx(40e6, rel=0.03)
+    assert res["vaf_pct"] > 95.0
+    one_spring = identify_json(p, "--model", "full")
+    assert [c["keys"] for c in one_spring["confounded"]] == [["plant.mu", "plant.screw_efficiency"]]
+
+
+def test_a_record_that_never_back_drives_the_screw_leaves_mu_and_eta_confounded(tmp_path):
+    """The screw by direction, but a mode threshold (1000 rad/s) no release reaches: the screw drives
+    throughout, the back-driven spring is not in the data, and the fit's information says so."""
+    p = tmp_path / "never.mcap"
+    record(p, HOT_PROFILE, HOT_TRUE + ["plant.screw_efficiency_by_direction=true",
+                                       "plant.screw_mode_switch_speed_radps=1000"])
+    rig = _rig(tmp_path, "screw_efficiency_by_direction: true", "screw_mode_switch_speed_radps: 1000.0")
+    res = identify_json(p, "--model", "full", "--config", str(rig))
+    [c] = res["confounded"]
+    assert "plant.mu" not in res["estimates"] and "plant.screw_efficiency" not in res["estimates"]
+    assert c["value"] == pytest.approx((TAN_ALPHA - 0.38) / 0.70, rel=0.03)
+    assert c["exponent_of_eta"] == pytest.approx(-1.0, abs=1e-3) and "back-driven spring" in c["why"]
+    # the value the configured mu would imply for eta is far from the truth: why no number is given for it
+    assert c["if_mu_as_configured"]["plant.screw_efficiency"] > 0.9
+
+
+def _fit_parameters(kth_b: bool):
+    names = ["R", "L", "Ke", "k", "d", "kth"] + (["kth_b"] if kth_b else []) + ["g", "tau", "i_off", "f_off"]
+    p = {"R": 0.48, "L": 0.023, "Ke": 0.0158, "k": 220.0, "d": 0.27, "kth": 12.0, "g": 350.0, "tau": 0.0,
+         "i_off": 0.0, "f_off": 0.0}
+    return names, p
+
+
+def test_screw_friction_reads_the_information_of_the_fit():
+    """``screw_friction`` against the delta method by hand, on a diagonal covariance of the fit's
+    log-parameters: one spring, var(log q) = var(kth) + var(g) + var(Ke) + var(k) for
+    q = (tan alpha - mu)/eta = kth J/(g a3 a4), J = Ke/k; two springs, var(log eta) =
+    (var(kth) + var(kth_b)) / (1 + s)^2 with s = dlog eta_b/dlog eta (log kth_b/kth = log eta + log eta_b)."""
+    from ewbd.config import load_config
+    from ewbd.tools.identify import geometry_of, screw_friction
+    from sim_backend.friction import back_driven_efficiency
+    plant = load_config(None, ["plant.screw_efficiency_by_direction=true"])[0].plant
+    geo = geometry_of(plant)
+    names, p = _fit_parameters(False)
+    var = np.array([1e-6, 2e-6, 3e-6, 4e-6, 5e-6, 6e-6, 7e-6, 1e-8, 1e-6, 1.0])
+    res = screw_friction(p, names, np.diag(var), geo)
+    [c] = res.confounded
+    q = p["kth"] * p["Ke"] / p["k"] / (p["g"] * geo["a3a4"])
+    assert c["value"] == pytest.approx(q, rel=1e-12) and c["exponent_of_eta"] == pytest.approx(-1.0, abs=1e-9)
+    assert c["stderr"] / c["value"] == pytest.approx(np.sqrt(6e-6 + 7e-6 + 3e-6 + 4e-6), rel=1e-6)
+    assert res.estimates == {} and res.not_identifiable == []
+    # two springs, consistent with eta 0.7 and mu 0.38
+    names, p = _fit_parameters(True)
+    eta, mu = 0.7, 0.38
+    eb = back_driven_efficiency(eta, plant.lead_m, plant.screw_mean_diameter_m)
+    p["kth"] = (TAN_ALPHA - mu) / eta * p["g"] * geo["a3a4"] * p["k"] / p["Ke"]
+    p["kth_b"] = p["kth"] * eta * eb
+    var = np.array([1e-6, 2e-6, 3e-6, 4e-6, 5e-6, 6e-6, 8e-6, 7e-6, 1e-8, 1e-6, 1.0])
+    res = screw_friction(p, names, np.diag(var), geo)
+    assert res.estimates["plant.mu"]["value"] == pytest.approx(mu, abs=1e-9)
+    assert res.estimates["plant.screw_efficiency"]["value"] == pytest.approx(eta, rel=1e-9)
+    h = 1e-6
+    s = (np.log(back_driven_efficiency(eta * np.exp(h), plant.lead_m, plant.screw_mean_diameter_m))
+         - np.log(back_driven_efficiency(eta * np.exp(-h), plant.lead_m, plant.screw_mean_diameter_m))) / (2 * h)
+    want = eta * np.sqrt(6e-6 + 8e-6) / (1 + s)
+    assert res.estimates["plant.screw_efficiency"]["stderr"] == pytest.approx(want, rel=1e-5)
+    # the back-driven spring undetermined (a huge variance): confounded again
+    var[6] = 1e6
+    res = screw_friction(p, names, np.diag(var), geo)
+    assert res.estimates == {} and res.confounded[0]["exponent_of_eta"] == pytest.approx(-1.0, abs=1e-6)

@@ -208,3 +208,129 @@ def test_tune_for_yield_bad_input_is_one_line_and_exit_2(args, needle):
     r = _ewbd("tune", *args)
     assert r.returncode == 2, r.stderr
     assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+# ------------------------------------------------------------------ the plant's extensions (issue 23)
+#: a heating pad on a 50 rad/s disc, the step held 0.5 s (a short sweep)
+HOT = ["plant.pad_thermal_enabled=true", "rig.disc_speed_radps=50", "tuning.hold_s=0.5"]
+
+
+def _report(*args):
+    r = _ewbd("robustness", "--monte-carlo", *args, "--json")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    rep.pop("elapsed_s")
+    return rep
+
+
+def test_a_sweep_with_a_heating_pad_runs_on_the_scalar_engine_reproducibly():
+    """8 samples of the heating pad's temperature coefficient: the scalar engine (named in the report),
+    the same report on 1 worker and on 2 (chunks of 3), and the worst sample's printed --set values give
+    the same metrics through `simulate` (1e-12: the same engine and metrics) and through `ewbd run --fast`."""
+    args = ["8", "--tolerance", "plant.mu_temp_coeff_per_k=uniform:0.001,0.01", "--tolerance",
+            "plant.motor_resistance_ohm=±10%", *sum((["--set", s] for s in HOT), []), "--chunk", "3"]
+    one, two = _report(*args, "--workers", "1"), _report(*args, "--workers", "2")
+    assert one == two
+    assert one["engine"] == {"kind": "scalar", "extensions_on": ["pad_thermal_enabled"]}
+    assert sum(d["measured"] for d in one["metrics"].values()) == 8 * len(montecarlo.METRICS)
+    w = one["worst"]
+    assert w["reason"] is None and len(w["set"]) == 2
+    config, _ = load_config(None, HOT + w["set"])
+    [s] = [m for m in metrics_of_result(simulate(config, tuning_step(config.tuning))) if m.direction == "apply"]
+    for key in ("rise_time_s", "overshoot_pct", "settling_time_s", "peak_current_a", "peak_motor_speed_radps"):
+        want = w["metrics"][key]  # None: not reached within the hold (the settling, on a heating pad)
+        assert (getattr(s, key) is None) if want is None else getattr(s, key) == pytest.approx(want, rel=1e-12), key
+    assert abs(s.steady_state_error_n) / 10217.0 * 100 == pytest.approx(w["metrics"]["sse_pct"], rel=1e-12)
+    r = _ewbd(*shlex.split(w["reproduce"])[1:], "--json")
+    assert r.returncode == 0, r.stderr
+    [step] = [s for s in json.loads(r.stdout)["steps"] if s["direction"] == "apply"]
+    assert step["overshoot_pct"] == pytest.approx(w["metrics"]["overshoot_pct"], rel=1e-9)
+    text = _ewbd("robustness", "--monte-carlo", *args, "--workers", "1").stdout
+    assert "engine: scalar (plant extensions on: pad_thermal_enabled" in text
+    assert "engine: batched (the linear model" in _ewbd("robustness", "--monte-carlo", "2", "--tolerance",
+                                                        "plant.mu=±1%", "--set", "tuning.hold_s=0.3").stdout
+
+
+def test_the_scalar_path_equals_the_batched_one_where_the_extension_changes_nothing():
+    """A pad that heats on a disc at rest keeps mu where it is: the scalar path (one `simulate` per
+    sample) and the batched engine must then give the same samples (1e-9: mu to the grid's 3e-17)."""
+    tols = ["plant.motor_resistance_ohm=±10%", "plant.caliper_stiffness_n_per_m=normal:5%"]
+    cold, _ = load_config(None, ["tuning.hold_s=0.5"])
+    inert, _ = load_config(None, ["tuning.hold_s=0.5", "plant.pad_thermal_enabled=true", "rig.disc_speed_radps=0"])
+    a = montecarlo.run_chunk(_sweep(cold, tols), (0, 6))
+    b = montecarlo.run_chunk(_sweep(inert, tols), (0, 6))
+    assert _sweep(inert, tols).extensions_on and not _sweep(cold, tols).extensions_on
+    for m in montecarlo.METRICS:
+        np.testing.assert_allclose(b[m], a[m], rtol=1e-9, atol=1e-12, err_msg=m)
+    assert list(a["reason"]) == list(b["reason"])
+
+
+def test_a_plant_that_self_locks_during_its_run_counts_against_the_yield_with_that_reason():
+    config, _ = load_config(None, HOT + ["plant.mu_temp_coeff_per_k=0.05"])
+    sweep = _sweep(config, ["plant.mu=uniform:0.40,0.45"], seed=2)
+    s = montecarlo.sweep_samples(sweep, 8, workers=1, dask=None, progress=False)
+    hot = s["reason"] == "plant_self_locked"
+    assert hot.any() and (~hot).any()
+    assert np.all(s["value:plant.mu"] < np.tan(np.radians(config.plant.alpha_deg)))  # none locked at rest
+    assert np.all(np.isnan(s["overshoot_pct"][hot])) and not np.isnan(s["overshoot_pct"][~hot]).any()
+    passed, excess = montecarlo.judge(config, s)
+    assert not passed[hot].any() and np.all(np.isinf(excess[hot]))
+    assert montecarlo.failures(config, s)["plant_self_locked"] == int(hot.sum())
+    i = int(np.flatnonzero(hot)[0])
+    one = load_config(None, HOT + ["plant.mu_temp_coeff_per_k=0.05", f"plant.mu={float(s['value:plant.mu'][i])!r}"])[0]
+    assert simulate(one, sweep.profile).fault == "plant_self_locked"
+
+
+def test_a_screw_that_self_locks_back_driven_is_a_failure_not_a_run():
+    """With the screw's efficiency by direction, eta_f below ~0.5 gives eta_b <= 0 (a self-locking screw,
+    refused by the schema): those samples fail with that reason. eta_b by hand here: tan(lambda) =
+    L/(pi d_m), phi = atan(tan(lambda)/eta_f) - lambda, eta_b = tan(lambda - phi)/tan(lambda)."""
+    import math
+    config, _ = load_config(None, ["plant.screw_efficiency_by_direction=true", "tuning.hold_s=0.3"])
+    sweep = _sweep(config, ["plant.screw_efficiency=uniform:0.40,0.70"], seed=4)
+    s = montecarlo.sweep_samples(sweep, 10, workers=1, dask=None, progress=False)
+    lam = math.atan(config.plant.lead_m / (math.pi * config.plant.screw_mean_diameter_m))
+    eta_b = [math.tan(2 * lam - math.atan(math.tan(lam) / e)) / math.tan(lam) for e in s["value:plant.screw_efficiency"]]
+    locked = np.array(eta_b) <= 0
+    assert locked.any() and (~locked).any()
+    assert np.all(s["reason"][locked] == "screw_self_locking") and np.all(s["reason"][~locked] != "screw_self_locking")
+    assert not np.isnan(s["rise_time_s"][~locked]).any()
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--tolerance", "plant.mu_temp_coeff_per_k=±10%"], "its plant extension is off (plant.pad_thermal_enabled)"),
+    (["--tolerance", "rig.disc_speed_radps=uniform:10,20"], "plant.pad_thermal_enabled or plant.mu_low_speed_radps"),
+    (["--tolerance", "plant.mu_low_speed_radps=±10%"], "configured null (off)"),
+    (["--tolerance", "plant.wet_table=±1%"], "not a float key"),
+    (["--tolerance", "rig.disc_speed_radps=±10%", "--set", "plant.pad_thermal_enabled=true",
+      "--set", "rig.disc_speed_radps=[[0, 0], [1, 50]]"], "table over time"),
+    (["--tolerance", "rig.disc_speed_radps=uniform:-5,5", "--set", "plant.pad_thermal_enabled=true"],
+     "leaves rig.disc_speed_radps's bounds >= 0"),
+])
+def test_bad_extension_tolerances_are_one_line_and_exit_2(args, needle):
+    r = _ewbd("robustness", "--monte-carlo", "4", *args)
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@pytest.mark.parametrize("args", [
+    ["--tolerance", "plant.mu=±1%", "--set", "plant.pad_thermal_enabled=true"],
+    ["--tolerance", "plant.screw_mean_diameter_m=±1%", "--set", "plant.screw_efficiency_by_direction=true"],
+    ["--tolerance", "plant.mu_temp_coeff_per_k=±1%"],
+    ["--tolerance", "rig.disc_speed_radps=uniform:0,10"],
+])
+def test_tune_for_yield_refuses_the_extensions_it_cannot_simulate(args):
+    """`ewbd tune --robust-monte-carlo` runs on the batched engine alone (the linear model)."""
+    r = _ewbd("tune", "--robust-monte-carlo", "4", *args)
+    assert r.returncode == 2 and "linear model" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_every_float_extension_key_is_a_tolerance_or_says_why_not():
+    """The tolerances' table of what turns each extension key on covers every float key of the extensions."""
+    from typing import get_args
+
+    from sim_backend.params import EXTENSION_KEYS, PlantParams
+    from ewbd.tools.tolerances import EXTENSION_NEEDS
+    floats = {f"plant.{k}" for k in EXTENSION_KEYS
+              if float in (PlantParams.model_fields[k].annotation, *get_args(PlantParams.model_fields[k].annotation))}
+    assert floats | {"rig.disc_speed_radps"} == set(EXTENSION_NEEDS)

@@ -172,3 +172,69 @@ def test_robustness_plot(tmp_path):
     r = _cli("--mu", "0.35", "--geometry", "optimized", "--plot", str(out))
     assert r.returncode == 0, r.stderr
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ------------------------------------------------------------------ the plant's extensions (issue 23)
+HOT = ["plant.pad_thermal_enabled=true", "rig.disc_speed_radps=50", "plant.mu_temp_coeff_per_k=0.01",
+       "plant.screw_efficiency_by_direction=true"]
+
+
+def test_scenarios_take_the_extensions_keys():
+    config, _ = load_config()
+    extra = {"plant.pad_thermal_enabled": True, "rig.disc_speed_radps": 50, "plant.wet_table": [[0.0, 1.0], [1.0, 0.9]],
+             "plant.mu_low_speed_radps": None, "plant.screw_mode_switch_ticks": 5}
+    c = scenario_config(config, "normal", 0.4, extra)
+    assert c.plant.pad_thermal_enabled and c.rig.disc_speed_radps == 50.0 and c.plant.wet_table == [[0.0, 1.0], [1.0, 0.9]]
+    assert c.plant.screw_mode_switch_ticks == 5 and c.plant.mu == 0.4 and c.plant.geometry == "normal"
+    assert c.plant.extensions_on == ["pad_thermal_enabled", "wet_table"]
+
+
+def test_robustness_with_the_extensions_says_what_is_simulated_and_what_is_linear():
+    """A heating pad (k_T 0.01/K at 50 rad/s) and the screw by direction: the step metrics are the
+    simulation's (which heats the pad: at mu 0.42 the plant self-locks during the step, the row says so);
+    margins and poles are those of the linear model, the same as without the extensions (it leaves them
+    out, and the report says so), plus the back-driven linearization, checked against python-control."""
+    from ewbd.engine import simulate
+    from ewbd.metrics import metrics_of_result
+    from ewbd.tools.robustness import format_robustness, robustness, tuning_step
+    hot, _ = load_config(overrides=HOT)
+    cold, _ = load_config()
+    rep = robustness(hot, [0.35, 0.42], ["optimized"])
+    ref = robustness(cold, [0.35, 0.42], ["optimized"])
+    assert rep["plant_extensions"] == {"on": ["screw_efficiency_by_direction", "pad_thermal_enabled"],
+                                       "rig": {"disc_speed_radps": 50.0}}
+    assert "not in it" in rep["analyses"]["linear"] and "modelled" in rep["analyses"]["step"]
+    assert "plant_extensions" not in ref and "simulated_plant" not in ref["rows"][0]
+    t = math.tan(math.radians(24.5))
+    for row, cold_row in zip(rep["rows"], ref["rows"]):
+        assert row["margins"] == cold_row["margins"] and row["poles"] == cold_row["poles"]
+        assert row["linear_model"] == {"mu": row["mu"], "eta": 0.63, "screw": "driving"}
+        res = simulate(scenario_config(hot, "optimized", row["mu"]), tuning_step(hot.tuning))
+        [s] = [m for m in metrics_of_result(res) if m.direction == "apply"]
+        assert row["step"]["overshoot_pct"] == s.overshoot_pct != cold_row["step"]["overshoot_pct"]
+        sp = row["simulated_plant"]
+        assert sp["mu_min"] == pytest.approx(row["mu"], abs=1e-4) and sp["mu_max"] > row["mu"] + 0.01
+        assert sp["pad_temp_max_c"] > 30.0 and sp["screw_mode_switches"] > 0
+        assert sp["fault"] == row["step"]["fault"] == res.fault
+    assert [r["step"]["fault"] for r in rep["rows"]] == [None, "plant_self_locked"]
+    assert rep["rows"][1]["simulated_plant"]["mu_max"] == pytest.approx(t, abs=2e-3)
+    # the back-driven linearization: python-control on the model with eta = 1/eta_b
+    eta_b = hot.plant.back_driven_efficiency
+    assert rep["rows"][0]["back_driven"]["linear_model"]["eta_b"] == eta_b
+    c = scenario_config(hot, "optimized", 0.35)
+    m = continuous_model(c.plant, eta=1.0 / eta_b)
+    plant = control.sample_system(control.ss(m.A, m.B, m.C, m.D), c.dt_s, method="zoh")
+    cp = c.controller
+    ctl = (control.tf([cp.kp], [1], c.dt_s)
+           + control.sample_system(control.tf([cp.ki], [1, 0]), c.dt_s, method="tustin")
+           + control.sample_system(control.tf([cp.kd, 0], [cp.tf, 1]), c.dt_s, method="tustin"))
+    gm, pm, _, _, wgc, _ = control.stability_margins(control.series(control.ss(ctl), plant))
+    back = rep["rows"][0]["back_driven"]["margins"]
+    assert back["gain_margin_db"] == pytest.approx(20 * math.log10(gm), rel=1e-3)
+    assert back["phase_margin_deg"] == pytest.approx(pm, abs=0.05) and back["phase_margin_deg"] != pytest.approx(
+        rep["rows"][0]["margins"]["phase_margin_deg"], abs=1.0)
+    assert rep["limits"][0]["back_driven"]["unstable_intervals"] == []
+    text = format_robustness(rep)
+    assert "plant extensions on: screw_efficiency_by_direction, pad_thermal_enabled" in text
+    assert "the plant extensions are not in it" in text and "the plant during the step (the simulation)" in text
+    assert "FAULT plant_self_locked" in text and "frozen back-driven" in text

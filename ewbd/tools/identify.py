@@ -18,9 +18,16 @@ gives J_m and D_m. ``--model full`` (the pad on the disc, no air gap, in contact
 adds the load: the screw and calliper act on the shaft as a torsion spring k_theta, and
 the force follows the angle statically, F = g theta (the screw mode, ~8 kHz, is far above
 any loop rate: it is not observable, so K_a and D_a are named not identifiable). g gives
-the calliper stiffness (geometry known), k_theta then the screw efficiency at the
-configured mu (assumption) and under K_t = K_e (the motor sees k_theta J_m; with the reference's
-K_t 1.3 % below K_e, eta comes out 1.3 % low, as J_m comes out 1.3 % high). Experiment:
+the calliper stiffness (geometry known). The pad friction mu and the screw efficiency eta act
+on k_theta J_m only through (tan alpha - mu)/eta (the motor row's screw terms divided by eta,
+the wedge's spring proportional to tan alpha - mu): from such a record they are confounded,
+and the report gives that combination with its standard error, under K_t = K_e (with the
+reference's K_t 1.3 % below K_e it comes out 1.3 % high, as J_m does), and no number for either
+(``screw_friction`` reads that from the fit's information carried to (mu, eta)). With the
+screw's efficiency by direction in the rig's config (``--config``), the spring is
+(tan alpha - mu)/eta_f while the screw drives and (tan alpha - mu) eta_b while a release
+back-drives it, eta_b a known function of eta_f (the lead and mean diameter): a record with
+releases then separates mu and eta, and both are reported. Experiment:
 ``ident-steps:on_disc=1`` (unipolar steps, the pad on the disc from rest, no air gap).
 
 Method: output-error least squares on the exactly discretized model (zero-order hold via
@@ -65,7 +72,7 @@ KEYS = {
     "R_m": "plant.motor_resistance_ohm", "L_m": "plant.motor_inductance_h",
     "K_e": "plant.motor_back_emf_v_s_per_rad", "K_t": "plant.motor_torque_constant_nm_per_a",
     "J_m": "plant.motor_inertia_kg_m2", "D_m": "plant.motor_friction_nm_s_per_rad",
-    "K_cal": "plant.caliper_stiffness_n_per_m", "eta": "plant.screw_efficiency",
+    "K_cal": "plant.caliper_stiffness_n_per_m", "eta": "plant.screw_efficiency", "mu": "plant.mu",
     "K_a": "plant.screw_stiffness_n_per_m", "D_a": "plant.screw_damping_n_s_per_m",
 }
 
@@ -296,14 +303,18 @@ def _zoh_parts(A: np.ndarray, B: np.ndarray, dt: float, f: float) -> tuple[np.nd
     return Ad, g_late, ad @ g_early
 
 
-def simulate(p: dict, u: np.ndarray, dt: float, theta0: float) -> np.ndarray:
-    """States [i, w, theta] (rows = samples) from rest for the held voltages ``u``; y[k] after u[:k]."""
-    A, B = _cont(p)
+def simulate(p: dict, u: np.ndarray, dt: float, theta0: float, screw_rule: tuple[int, float] | None = None) -> np.ndarray:
+    """States [i, w, theta] (rows = samples) from rest for the held voltages ``u``; y[k] after u[:k].
+    ``screw_rule`` (with ``p["kth_b"]``): the screw by direction, its mode rule (ticks, speed):
+    ``_simulate_switched``."""
     tau = max(p.get("tau", 0.0), 0.0) / dt
     m, f = int(math.floor(tau)), tau - math.floor(tau)
-    Ad, G0, G1 = _zoh_parts(A, B, dt, f)
     us = np.concatenate([np.zeros(m), u])[: len(u)]        # delayed by m whole periods
     us1 = np.concatenate([[0.0], us])[: len(u)]            # and one more for the early part
+    if screw_rule is not None:
+        return _simulate_switched(p, us, us1, dt, f, screw_rule, theta0)
+    A, B = _cont(p)
+    Ad, G0, G1 = _zoh_parts(A, B, dt, f)
     # the exact recursion x[k+1] = Ad x[k] + G0 us[k] + G1 us1[k], per state as a transfer
     # function run by lfilter (C speed; a Python loop over the samples would dominate the fit)
     from scipy.signal import lfilter, ss2tf
@@ -314,6 +325,40 @@ def simulate(p: dict, u: np.ndarray, dt: float, theta0: float) -> np.ndarray:
         for G, v in ((G0, us), (G1, us1)):
             num, den = ss2tf(Ad, G, C, np.zeros((1, 1)))  # strictly proper: y[k] from v[:k]
             out[:, j] += lfilter(num[0], den, v)
+    out[:, 2] += theta0
+    return out
+
+
+def _simulate_switched(p: dict, us: np.ndarray, us1: np.ndarray, dt: float, f: float, rule: tuple[int, float],
+                       theta0: float) -> np.ndarray:
+    """``simulate``'s recursion with the screw's two modes: the load spring ``kth`` while it drives,
+    ``kth_b`` while it is back-driven, the mode following the plant's rule (sim_backend/plant.py,
+    step 4) on the simulated state: in contact the power through the screw has the sign of
+    (theta - theta0) x speed; the mode starts driving and switches once that power has kept the
+    other sign ``rule[0]`` samples with |speed| above ``rule[1]``; the mode decided at sample k holds
+    over period k. A loop on Python floats (a switched system has no transfer function for lfilter)."""
+    ticks, speed = rule
+    modes = []
+    for kth in (p["kth"], p["kth_b"]):
+        A, B = _cont({**p, "kth": kth})
+        Ad, G0, G1 = _zoh_parts(A, B, dt, f)
+        modes.append(tuple(float(v) for v in (*Ad.ravel(), *G0[:, 0], *G1[:, 0])))
+    out = np.empty((len(us), 3))
+    x0 = x1 = x2 = 0.0
+    back, against = False, 0
+    for k, (v, v1) in enumerate(zip(us.tolist(), us1.tolist())):
+        out[k] = (x0, x1, x2)
+        power = x2 * x1
+        if (power > 0.0) if back else (power < 0.0):
+            against += 1
+            if against >= ticks and abs(x1) > speed:
+                back, against = not back, 0
+        else:
+            against = 0
+        a00, a01, a02, a10, a11, a12, a20, a21, a22, g0, g1, g2, h0, h1, h2 = modes[back]
+        x0, x1, x2 = (a00 * x0 + a01 * x1 + a02 * x2 + g0 * v + h0 * v1,
+                      a10 * x0 + a11 * x1 + a12 * x2 + g1 * v + h1 * v1,
+                      a20 * x0 + a21 * x1 + a22 * x2 + g2 * v + h2 * v1)
     out[:, 2] += theta0
     return out
 
@@ -492,6 +537,18 @@ class MotorModel:
         """The channels of ``measured`` from the simulated states [i, w, theta]."""
         return [states[:, 0] + p["i_off"], _speed(states[:, 2], rec.dt_s, measured_at)]
 
+    def for_record(self, rec: Record, geometry: dict) -> MotorModel:
+        """The model for this record on this rig (the screw's modes, for ``--model full``)."""
+        return self
+
+    def simulate(self, p: dict[str, float], rec: Record, theta0: float) -> np.ndarray:
+        return simulate(p, rec.u_v, rec.dt_s, theta0)
+
+    def screw_friction(self, p: dict[str, float], params: ParameterVector, cov: np.ndarray,
+                       geometry: dict) -> ScrewFriction:
+        """What the fit says about plant.mu and plant.screw_efficiency (nothing, off the disc)."""
+        return ScrewFriction({}, [], [], [])
+
     def quantities(self, p: dict[str, float], geometry: dict | None) -> Quantities:
         return Quantities(
             {"R_m": (p["R"], {"R": 1}), "L_m": (p["L"], {"L": 1}), "K_e": (p["Ke"], {"Ke": 1}),
@@ -506,11 +563,20 @@ class MotorModel:
 
 class FullModel(MotorModel):
     """``--model full``: the motor with the pad on the disc, the load spring k_theta on the shaft and
-    the force following the angle statically (F = g theta), seen also in the load cell."""
+    the force following the angle statically (F = g theta), seen also in the load cell. With the
+    screw's efficiency by direction on the rig (its config), the spring is ``kth`` while the screw
+    drives and ``kth_b`` while it is back-driven (``_simulate_switched``)."""
 
     telemetry = MotorModel.telemetry + ("force_n",)
     needs = MotorModel.needs + " and force"
     channels = MotorModel.channels + ("force",)
+
+    def __init__(self, geometry: dict | None = None):
+        self.geometry = geometry
+        self.screw_rule = (geometry["switch_ticks"], geometry["switch_speed_radps"]) if geometry else None
+
+    def for_record(self, rec: Record, geometry: dict) -> FullModel:
+        return FullModel(geometry) if geometry["by_direction"] else self
 
     def check_contact(self, path: str, max_force_n: float) -> None:
         if max_force_n <= MAX_FREE_FORCE_N:
@@ -518,14 +584,22 @@ class FullModel(MotorModel):
                                 "--model full needs the pad on the disc (use --model motor)")
 
     def parameters(self, rec: Record, theta0: float) -> ParameterVector:
-        """The motor's, then the load spring (from the reference) and the static gain force/angle
-        (from a least-squares line); the load-cell offset as one more nuisance parameter."""
+        """The motor's, then the load spring (from the reference; the back-driven one from it and the
+        rig's screw) and the static gain force/angle (from a least-squares line); the load-cell offset
+        as one more nuisance parameter."""
         motor = super().parameters(rec, theta0)
         ok = ~np.isnan(rec.force_n) & ~np.isnan(rec.theta_rad)
         g0 = float(np.polyfit(rec.theta_rad[ok] - theta0, rec.force_n[ok], 1)[0])
-        return ParameterVector(motor.log + (_log_parameter("kth", max(_reference_kth(), 1e-6)),
-                                            _log_parameter("g", max(g0, 1e-6))),
+        kth = max(_reference_kth(), 1e-6)
+        springs = (_log_parameter("kth", kth),)
+        if self.screw_rule is not None:
+            eta = _reference_plant().screw_efficiency
+            springs += (_log_parameter("kth_b", kth * eta * max(_eta_b(eta, self.geometry), 1e-3)),)
+        return ParameterVector(motor.log + springs + (_log_parameter("g", max(g0, 1e-6)),),
                                motor.nuisance + (Parameter("f_off", 0.0, -np.inf, np.inf),))
+
+    def simulate(self, p: dict[str, float], rec: Record, theta0: float) -> np.ndarray:
+        return simulate(p, rec.u_v, rec.dt_s, theta0, self.screw_rule)
 
     def measured(self, rec: Record, w_meas: np.ndarray) -> list[np.ndarray]:
         return super().measured(rec, w_meas) + [rec.force_n]
@@ -541,17 +615,129 @@ class FullModel(MotorModel):
         # g = K_cal t a3 a4 * s (s: the series factor of screw and wedge springs, ~0.998 at the reference)
         kcal = p["g"] / geo["g_per_kcal"]
         q.values["K_cal"] = (kcal, {"g": 1})
-        # k_theta J = a3^2 a4^2 series |kw| / eta with kw = K_cal t (mu - t) at the configured mu
-        eta = geo["a3a4_sq"] * kcal * geo["t"] * (geo["t"] - geo["mu"]) / (p["kth"] * p["Ke"] / p["k"])
-        q.values["eta"] = (eta, {"g": 1, "kth": -1, "Ke": -1, "k": 1})
-        q.assumptions.append(f"mu = {geo['mu']:g} (configured): the screw efficiency follows from the load spring "
-                             "and K_t = K_e (the motor sees k_theta J_m: eta inherits J_m's assumption); the screw mode (~8 kHz) is above the loop rate, so K_a and D_a are not "
-                             "observable; quasi-static force F = g theta")
+        q.assumptions.append(f"K_cal at mu = {geo['mu']:g} (configured; the series factor of the screw and wedge "
+                             f"springs moves it by at most {geo['kcal_mu_share'] * 100:.2g} % over mu in "
+                             "(0, tan(alpha))); the screw mode (~8 kHz) is above the loop rate, so K_a and D_a are "
+                             "not observable; quasi-static force F = g theta")
         q.not_observable += [KEYS["K_a"], KEYS["D_a"]]
         return q
 
+    def screw_friction(self, p: dict[str, float], params: ParameterVector, cov: np.ndarray,
+                       geometry: dict) -> ScrewFriction:
+        return screw_friction(p, params.names, cov, geometry)
+
 
 MODELS: dict[str, MotorModel] = {"motor": MotorModel(), "full": FullModel()}
+
+
+# ------------------------------------------------------------------ mu and eta (--model full)
+#: the least information, relative to the largest, of a direction in (log(tan alpha - mu), log eta)
+#: that counts as information at all (below: the direction is a null direction of the fit)
+NULL_INFORMATION = 1e-9
+
+
+@dataclass
+class ScrewFriction:
+    """What the fit says about plant.mu and plant.screw_efficiency: estimates of both, or the one
+    combination the data determine (``confounded``), or neither."""
+
+    estimates: dict[str, dict[str, float]]
+    confounded: list[dict]
+    not_identifiable: list[str]
+    assumptions: list[str]
+
+
+def _eta_b(eta_f: float, geometry: dict) -> float:
+    """The back-driven efficiency of the rig's screw at driving efficiency eta_f (the plant's formula)."""
+    from sim_backend.friction import back_driven_efficiency
+    return back_driven_efficiency(eta_f, geometry["lead_m"], geometry["d_m"])
+
+
+def _dlog_eta_b(eta_f: float, geometry: dict, h: float = 1e-6) -> float:
+    """d log eta_b / d log eta_f (central difference; 0 where eta_b is not positive nearby)."""
+    lo, hi = _eta_b(eta_f * math.exp(-h), geometry), _eta_b(eta_f * math.exp(h), geometry)
+    return (math.log(hi) - math.log(lo)) / (2 * h) if lo > 0 else 0.0
+
+
+def _separate(r: float, q: float, geometry: dict) -> tuple[float, float] | None:
+    """(mu, eta) from the two springs: kth_b/kth = r = eta eta_b(eta) (increasing in eta, from 0 where
+    eta_b = 0 to 1 at eta = 1) and (tan alpha - mu)/eta = q; None if no such pair exists."""
+    from scipy.optimize import brentq
+    lam = math.atan(geometry["lead_m"] / (math.pi * geometry["d_m"]))
+    lo = math.tan(lam) / math.tan(2 * lam)  # eta_b(lo) = 0
+    if not 0.0 < r < 1.0 or not lo < 1.0:
+        return None
+    eta = brentq(lambda e: e * _eta_b(e, geometry) - r, lo, 1.0, xtol=1e-14)
+    mu = geometry["t"] - q * eta
+    return (mu, eta) if 0.0 < mu < geometry["t"] else None
+
+
+def screw_friction(p: dict[str, float], names: list[str], cov: np.ndarray, geometry: dict) -> ScrewFriction:
+    """plant.mu and plant.screw_efficiency from the fit, or why not.
+
+    The fit's load springs are functions of the physical a = log(tan alpha - mu) and b = log eta:
+    log kth = a - b + log g - log J + log(a3 a4) (the motor row's screw terms divided by eta_f), and
+    with the screw by direction log kth_b = a + log eta_b(e^b) + ... (multiplied by eta_b). The fit's
+    information (the inverse of its covariance) carried to (a, b) through that map, the other
+    parameters profiled out (Schur complement), says what the data determine: both (an invertible
+    2x2 information, each relative standard error <= IDENTIFIABLE_REL_STDERR), or only the
+    combination along its best-determined eigenvector, (tan alpha - mu) eta^p (p = -1 exactly when
+    only the driving spring is seen: confounded), or neither."""
+    t, mu_cfg = geometry["t"], geometry["mu"]
+    keys = [KEYS["mu"], KEYS["eta"]]
+    q = p["kth"] * (p["Ke"] / p["k"]) / (p["g"] * geometry["a3a4"])  # (tan alpha - mu)/eta, driving
+    by_direction = "kth_b" in p
+    point = _separate(p["kth_b"] / p["kth"], q, geometry) if by_direction else None
+    mu0, eta0 = point or (mu_cfg, (t - mu_cfg) / q)
+    if not np.all(np.isfinite(cov)):
+        return ScrewFriction({}, [], keys, [])
+    ix = {n: i for i, n in enumerate(names)}
+    springs = [ix["kth"]] + ([ix["kth_b"]] if by_direction else [])
+    others = [i for i in range(len(names)) if i not in springs]
+    col = {i: c for c, i in enumerate(others)}
+    H = np.zeros((len(names), len(others) + 2))  # d(fit's coordinates) / d(others, a, b)
+    for i in others:
+        H[i, col[i]] = 1.0
+    slopes = [(ix["kth"], -1.0)] + ([(ix["kth_b"], _dlog_eta_b(eta0, geometry))] if by_direction else [])
+    for i, db in slopes:  # d log(spring) / d(a, b), and through g and J = Ke/k
+        H[i, -2], H[i, -1] = 1.0, db
+        H[i, col[ix["g"]]], H[i, col[ix["Ke"]]], H[i, col[ix["k"]]] = 1.0, -1.0, 1.0
+    info = H.T @ np.linalg.pinv(cov) @ H
+    o = slice(0, len(others))
+    info_ab = info[-2:, -2:] - info[-2:, o] @ np.linalg.pinv(info[o, o]) @ info[o, -2:]
+    info_ab = 0.5 * (info_ab + info_ab.T)
+    lam, vec = np.linalg.eigh(info_ab)
+    thr = IDENTIFIABLE_REL_STDERR
+    if point is not None and lam[0] > NULL_INFORMATION * lam[1]:
+        c = np.linalg.inv(info_ab)
+        se_mu, se_eta = (t - mu0) * math.sqrt(c[0, 0]), eta0 * math.sqrt(c[1, 1])
+        if se_mu <= thr * mu0 and se_eta <= thr * eta0:
+            return ScrewFriction({keys[0]: {"value": float(mu0), "stderr": float(se_mu)},
+                                  keys[1]: {"value": float(eta0), "stderr": float(se_eta)}}, [], [],
+                                 ["plant.mu and plant.screw_efficiency separated by the two screw modes: the "
+                                  "driving spring gives (tan(alpha) - mu)/eta_f, the back-driven one "
+                                  "(tan(alpha) - mu) eta_b, eta_b from the rig's lead_m and screw_mean_diameter_m; "
+                                  "eta from their ratio (J_m cancels), mu from the first (it inherits J_m's K_t = K_e "
+                                  "assumption)"])
+    e = vec[:, 1]
+    if lam[1] <= 0 or abs(e[0]) < 1e-9:
+        return ScrewFriction({}, [], keys, [])
+    power = float(e[1] / e[0])                  # log(comb) = a + power b
+    se_log = 1.0 / (abs(e[0]) * math.sqrt(lam[1]))
+    if se_log > thr:
+        return ScrewFriction({}, [], keys, [])
+    exact = abs(power + 1.0) <= 1e-3
+    name = "(tan(alpha) - mu) / eta" if exact else f"(tan(alpha) - mu) * eta^{power:.3g}"
+    value = q if exact else (t - mu0) * eta0 ** power
+    why = ("only the driving screw's load spring is seen, and in it mu and eta act through this one "
+           "combination (the motor row's screw terms are divided by eta, the wedge's spring is tan(alpha) - mu)"
+           + ("; the back-driven spring, which would separate them, is not determined by this record"
+              if by_direction else ""))
+    entry = {"keys": keys, "combination": name, "value": float(value), "stderr": float(value * se_log),
+             "exponent_of_eta": power, "tan_alpha": t, "why": why,
+             "if_mu_as_configured": {"plant.mu": mu_cfg, "plant.screw_efficiency": float((t - mu_cfg) / q)}}
+    return ScrewFriction({}, [entry], [], [f"{name} is seen through the load spring k_theta J_m: it inherits "
+                                           "J_m's K_t = K_e assumption"])
 
 
 # ------------------------------------------------------------------ the fit
@@ -577,7 +763,7 @@ class OutputError:
     def predict(self, x: np.ndarray) -> list[np.ndarray]:
         """The measured channels as the model simulates them over the whole record."""
         p = self.params.values(x)
-        states = simulate(p, self.rec.u_v, self.rec.dt_s, self.theta0)
+        states = self.kind.simulate(p, self.rec, self.theta0)
         return self.kind.predicted(p, states, self.rec, self.theta0, self.measured_at)
 
     def residual(self, x: np.ndarray) -> np.ndarray:
@@ -644,7 +830,8 @@ def _estimates(q: Quantities, params: ParameterVector, x: np.ndarray,
 
 def fit(rec: Record, model: str = "motor", geometry: dict | None = None) -> dict:
     """Estimates (config keys), standard errors, identifiability, VAF on the held-out segment."""
-    kind = MODELS[model]
+    geometry = geometry or geometry_of(_reference_plant())
+    kind = MODELS[model].for_record(rec, geometry)
     theta0 = float(rec.theta_rad[~np.isnan(rec.theta_rad)][0])
     params = kind.parameters(rec, theta0)
     n_fit = _fit_samples(rec)
@@ -652,7 +839,12 @@ def fit(rec: Record, model: str = "motor", geometry: dict | None = None) -> dict
     x, r = problem.solve()
     p = params.values(x)
     q = kind.quantities(p, geometry)
-    estimates, not_ident = _estimates(q, params, x, problem.covariance(x, r))
+    cov = problem.covariance(x, r)
+    estimates, not_ident = _estimates(q, params, x, cov)
+    friction = kind.screw_friction(p, params, cov, geometry)
+    estimates.update(friction.estimates)
+    not_ident += friction.not_identifiable
+    q.assumptions += friction.assumptions
     # validation: simulate the whole record, score the part the fit did not use
     preds = problem.predict(x)
     val = np.zeros(len(rec.u_v), bool)
@@ -661,7 +853,8 @@ def fit(rec: Record, model: str = "motor", geometry: dict | None = None) -> dict
             for name, y, yh in zip(kind.channels, problem.data, preds)}
     return {"model": model, "profile": rec.profile, "backend": rec.backend, "rate_hz": 1.0 / rec.dt_s,
             "samples": int(len(rec.u_v)), "fit_samples": n_fit, "validation_samples": int(len(rec.u_v) - n_fit),
-            "estimates": estimates, "not_identifiable": not_ident, "assumptions": q.assumptions,
+            "estimates": estimates, "not_identifiable": not_ident, "confounded": friction.confounded,
+            "assumptions": q.assumptions,
             # JSON has no NaN: a channel without a VAF (no variance in the validation segment) is null
             "vaf_pct": min((v for v in vafs.values() if math.isfinite(v)), default=None),
             "vaf_pct_by_channel": {k: (v if math.isfinite(v) else None) for k, v in vafs.items()},
@@ -677,13 +870,21 @@ def _screw(plant) -> tuple[float, float, float]:
 
 
 def geometry_of(plant) -> dict:
-    """What the rig's config knows for --model full (ratio, lead, angles, mu): the factors from the
-    static gain force/angle to K_cal and from the load spring to eta."""
+    """What the rig's config knows for --model full (ratio, lead, angles, mu, the screw): the factor
+    from the static gain force/angle to K_cal, a3 a4 (the load spring gives (tan alpha - mu)/eta
+    through it), and the screw's modes (by direction or not, its mean diameter, the mode rule)."""
     t, a3, a4 = _screw(plant)
     ka = plant.screw_stiffness_n_per_m
-    kw = plant.caliper_stiffness_n_per_m * t * (plant.mu - t)
-    series = (ka / a4 ** 2) / (ka / a4 ** 2 - kw)   # x_w/theta = a3 a4 * series
-    return {"t": t, "mu": plant.mu, "a3a4_sq": (a3 * a4) ** 2 * series, "g_per_kcal": t * a3 * a4 * series}
+
+    def series(mu: float) -> float:  # x_w/theta = a3 a4 * series
+        kw = plant.caliper_stiffness_n_per_m * t * (mu - t)
+        return (ka / a4 ** 2) / (ka / a4 ** 2 - kw)
+    s = series(plant.mu)
+    return {"t": t, "mu": plant.mu, "a3a4": a3 * a4, "g_per_kcal": t * a3 * a4 * s,
+            "kcal_mu_share": max(abs(series(0.0) / s - 1.0), abs(series(t) / s - 1.0)),
+            "by_direction": plant.screw_efficiency_by_direction, "lead_m": plant.lead_m,
+            "d_m": plant.screw_mean_diameter_m, "switch_ticks": plant.screw_mode_switch_ticks,
+            "switch_speed_radps": plant.screw_mode_switch_speed_radps}
 
 
 def _reference_kth() -> float:
@@ -701,6 +902,14 @@ def format_result(res: dict) -> str:
         lines.append(f"  {key:<40} {e['value']:12.5g}  +- {e['stderr']:.3g}  ({rel:.2f} %)")
     for key in res["not_identifiable"]:
         lines.append(f"  {key:<40} {'not identifiable':>12}  (the data cannot determine it)")
+    for c in res.get("confounded", []):
+        lines.append(f"  {' and '.join(c['keys'])}: confounded, only {c['combination']} = {c['value']:.5g} "
+                     f"+- {c['stderr']:.3g} ({100 * c['stderr'] / c['value']:.2f} %) is determined "
+                     f"(tan(alpha) = {c['tan_alpha']:.4f}; the fit's best-determined direction has eta to the power "
+                     f"{c['exponent_of_eta']:.4f})")
+        given = c["if_mu_as_configured"]
+        lines.append(f"    {c['why']}; with plant.mu = {given['plant.mu']:g} as configured, plant.screw_efficiency "
+                     f"would be {given['plant.screw_efficiency']:.4g} (an assumption, not an estimate)")
     by = ", ".join(f"{k} {v:.2f} %" if v is not None else f"{k} -" for k, v in res["vaf_pct_by_channel"].items())
     vaf = f"{res['vaf_pct']:.2f} %" if res["vaf_pct"] is not None else "-"
     lines.append(f"  VAF on the validation segment: {vaf} ({by}); input delay "
@@ -713,8 +922,11 @@ def snippet(res: dict) -> str:
     """A config snippet with the identified values (merge it with --config)."""
     vaf = f"{res['vaf_pct']:.2f} %" if res["vaf_pct"] is not None else "-"
     lines = [f"# ewbd identify ({res['model']} model) from {res['profile']}: VAF {vaf}",
-             "# not identifiable (kept from the base config): " + (", ".join(res["not_identifiable"]) or "none"),
-             "plant:"]
+             "# not identifiable (kept from the base config): " + (", ".join(res["not_identifiable"]) or "none")]
+    for c in res.get("confounded", []):
+        lines.append(f"# confounded (kept from the base config): {', '.join(c['keys'])}; only "
+                     f"{c['combination']} = {c['value']:.6g} +- {c['stderr']:.2g} is determined")
+    lines.append("plant:")
     for key, e in res["estimates"].items():
         lines.append(f"  {key.split('.', 1)[1]}: {e['value']:.6g}   # +- {e['stderr']:.2g}")
     return "\n".join(lines) + "\n"

@@ -1,10 +1,18 @@
 """``ewbd robustness --monte-carlo N``: the configured controller over production tolerances.
 
-One rule: every sample is judged, none is dropped. A sample is simulated on the batched
-engine (the full step as tuning scores it), measured by the one step-metrics definition and
-held to the tuning's targets; a sample whose wedge self-locks (mu >= tan alpha) is not
-simulated and fails with that reason; one whose run leaves the safety limits or goes
-non-finite fails as a fault, as the daemon would stop it. The samples come from
+One rule: every sample is judged, none is dropped. A sample is simulated (the full step as
+tuning scores it), measured by the one step-metrics definition and held to the tuning's
+targets; a sample whose wedge self-locks (mu >= tan alpha), or whose screw does
+(``screw_self_locking``: a back-driven efficiency <= 0), is not simulated and fails with that
+reason; one whose run leaves the safety limits or goes non-finite fails as a fault, as the
+daemon would stop it; one whose plant self-locks during the run (``plant_self_locked``: a hot
+pad's mu reached tan alpha) fails with that reason, unmeasured (the run ended there).
+
+The engine: the batched one (``simulate_batch``, the linear model) while no plant extension is
+on; with one on (``PlantParams.extensions_on``; a tolerance on an extension's key needs it on,
+``ewbd.tools.tolerances``) the batched engine refuses (``BatchRefused``) and each sample runs on
+the scalar engine (``simulate``) instead, on its config built through the one schema: same
+seeding, same metrics, same report, which names the engine. The samples come from
 ``ewbd.tools.tolerances`` (seeded by index), in chunks that ``ewbd.tools.distribute`` runs
 here, on a process pool or on Dask; results do not depend on either.
 """
@@ -27,6 +35,9 @@ METRICS = {"rise_time_s": "max_rise_time_s", "overshoot_pct": "max_overshoot_pct
            "peak_current_a": None, "peak_motor_speed_radps": None}
 SIGNALS = ("force_n", "current_a", "voltage_cmd_v", "omega_m_radps", "saturated", "encoder_angle_rad")
 CHUNK_SAMPLES = 1000   # (T, chunk) arrays of the recorded signals: ~100 MB a chunk at 2.1 s, 1 kHz
+#: the scalar engine's chunk: ~0.5 s of work each at 2.1 s per sample, enough chunks to keep every
+#: worker busy and the progress bar moving (its per-chunk cost is a small share of that)
+SCALAR_CHUNK_SAMPLES = 25
 CONFIDENCE = 0.95
 
 
@@ -39,10 +50,20 @@ class Sweep:
     tolerances: tuple[Tolerance, ...]
     seed: int
 
+    @property
+    def extensions_on(self) -> list[str]:
+        """The plant extensions on (then every sample runs on the scalar engine)."""
+        return self.config.plant.extensions_on
+
+
+def engine_of(config: EwbdConfig) -> dict:
+    """Which engine the sweep runs on, and why."""
+    on = config.plant.extensions_on
+    return {"kind": "scalar" if on else "batched", "extensions_on": on}
+
 
 def run_chunk(sweep: Sweep, chunk: tuple[int, int]) -> dict[str, np.ndarray]:
     """Samples chunk[0]..chunk[1]-1: their values, metrics (NaN: not measured) and failure reasons."""
-    from ewbd.engine import simulate_batch
     start, stop = chunk
     n = stop - start
     values = draw(list(sweep.tolerances), sweep.seed, start, stop)
@@ -50,20 +71,67 @@ def run_chunk(sweep: Sweep, chunk: tuple[int, int]) -> dict[str, np.ndarray]:
            **{m: np.full(n, np.nan) for m in METRICS}, "reason": np.full(n, "", dtype=object)}
     locked = _self_locking(sweep.config, values)
     out["reason"][locked] = "self_locking"
-    run = ~locked
+    screw = ~locked & _screw_self_locking(sweep.config, values)
+    out["reason"][screw] = "screw_self_locking"
+    run = ~locked & ~screw
     if run.any():
-        by_section = {"plant": {}, "sensors": {}}
-        for t in sweep.tolerances:
-            by_section[t.section][t.name] = values[t.key][run]
         with np.errstate(all="ignore"):
-            res = simulate_batch(sweep.config, sweep.profile, int(run.sum()), signals=SIGNALS, **by_section)
-            measured = _measure(sweep.config, res)
-        for m, v in measured.items():
-            if m == "reason":
-                out["reason"][run] = v
+            if sweep.extensions_on:
+                _run_scalar(sweep, values, np.flatnonzero(run), out)
             else:
-                out[m][run] = v
+                _run_batched(sweep, values, run, out)
     return out
+
+
+def _run_batched(sweep: Sweep, values: dict[str, np.ndarray], run: np.ndarray, out: dict) -> None:
+    """The samples ``run`` (a mask) in one ``simulate_batch``."""
+    from ewbd.engine import simulate_batch
+    by_section = {"plant": {}, "sensors": {}}
+    for t in sweep.tolerances:
+        by_section[t.section][t.name] = values[t.key][run]
+    res = simulate_batch(sweep.config, sweep.profile, int(run.sum()), signals=SIGNALS, **by_section)
+    _store(out, run, _measure(sweep.config, res))
+
+
+def _run_scalar(sweep: Sweep, values: dict[str, np.ndarray], rows: np.ndarray, out: dict) -> None:
+    """The samples ``rows`` (chunk positions) one by one on ``simulate``; the runs that reach the
+    profile's end measured together, as the batched path measures its batch."""
+    from ewbd.engine import BatchResult, simulate
+    whole, results = [], []
+    for j in rows:
+        res = simulate(sample_config(sweep.config, sweep.tolerances, values, int(j)), sweep.profile)
+        if res.fault is None:
+            whole.append(j)
+            results.append(res)
+            continue
+        # the run ended early: a safety limit it crossed before the end is what the daemon would
+        # have stopped it for; else the plant's own fault
+        partial = BatchResult(res.rate_hz, res.t_s, res.setpoint_n, {s: getattr(res, s)[None] for s in SIGNALS})
+        out["reason"][j] = _faults(sweep.config, partial)[0] or res.fault
+    if results:
+        first = results[0]
+        batch = BatchResult(first.rate_hz, first.t_s, first.setpoint_n,
+                            {s: np.stack([getattr(r, s) for r in results]) for s in SIGNALS})
+        _store(out, np.asarray(whole), _measure(sweep.config, batch))
+
+
+def _store(out: dict, where: np.ndarray, measured: dict[str, np.ndarray]) -> None:
+    for m, v in measured.items():
+        if m == "reason":
+            out["reason"][where] = v
+        else:
+            out[m][where] = v
+
+
+def sample_config(config: EwbdConfig, tolerances: tuple[Tolerance, ...], values: dict[str, np.ndarray],
+                  j: int) -> EwbdConfig:
+    """The config of the chunk's sample j: the tolerances' keys set to its values, validated by the
+    one schema (as ``--set`` with those values would be)."""
+    from ewbd.config import build_config
+    data = config.model_dump()
+    for t in tolerances:
+        data[t.section][t.name] = float(values[t.key][j])
+    return build_config(data, "Monte Carlo sample")
 
 
 def _self_locking(config: EwbdConfig, values: dict[str, np.ndarray]) -> np.ndarray:
@@ -71,6 +139,22 @@ def _self_locking(config: EwbdConfig, values: dict[str, np.ndarray]) -> np.ndarr
     mu = values.get("plant.mu", np.full(n, config.plant.mu))
     alpha = values.get("plant.alpha_deg", np.full(n, config.plant.alpha_deg))
     return mu >= np.tan(np.radians(alpha))
+
+
+def _screw_self_locking(config: EwbdConfig, values: dict[str, np.ndarray]) -> np.ndarray:
+    """With the screw's efficiency by direction: the samples whose back-driven efficiency is <= 0
+    (the schema refuses such a screw: 0 V would not release the brake)."""
+    from sim_backend.friction import back_driven_efficiency
+    n = len(next(iter(values.values()))) if values else 0
+    p = config.plant
+    if not p.screw_efficiency_by_direction:
+        return np.zeros(n, bool)
+
+    def key(name: str) -> np.ndarray:
+        return values.get(f"plant.{name}", np.full(n, getattr(p, name)))
+    eff, lead, diameter = key("screw_efficiency"), key("lead_m"), key("screw_mean_diameter_m")
+    return np.array([back_driven_efficiency(float(e), float(a), float(d)) <= 0
+                     for e, a, d in zip(eff, lead, diameter)], bool)
 
 
 def _measure(config: EwbdConfig, res) -> dict[str, np.ndarray]:
@@ -111,9 +195,12 @@ def _faults(config: EwbdConfig, res) -> np.ndarray:
 
 
 def sweep_samples(sweep: Sweep, samples: int, *, workers: int, dask: str | None, progress: bool,
-                  chunk_samples: int = CHUNK_SAMPLES) -> dict[str, np.ndarray]:
-    """All samples, in index order (chunks on ``ewbd.tools.distribute``)."""
+                  chunk_samples: int | None = None) -> dict[str, np.ndarray]:
+    """All samples, in index order (chunks on ``ewbd.tools.distribute``; ``chunk_samples`` None: the
+    engine's default)."""
     from ewbd.tools.distribute import map_chunks, sample_chunks
+    if chunk_samples is None:
+        chunk_samples = SCALAR_CHUNK_SAMPLES if sweep.extensions_on else CHUNK_SAMPLES
     parts = map_chunks(partial(run_chunk, sweep), sample_chunks(samples, chunk_samples), workers=workers,
                        dask=dask, progress=progress, desc="ewbd robustness")
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -172,9 +259,11 @@ def distribution(values: np.ndarray) -> dict[str, float | None]:
 
 def monte_carlo(config: EwbdConfig, profile: Profile, tolerances: list[Tolerance], samples: int, seed: int, *,
                 workers: int = 1, dask: str | None = None, progress: bool = False,
-                chunk_samples: int = CHUNK_SAMPLES) -> tuple[dict, dict[str, np.ndarray]]:
-    """The sweep's report (distributions, yield with its interval, failures and the worst sample)
-    and the per-sample values and metrics it was made from. ``profile``: the tuning's step."""
+                chunk_samples: int | None = None, base_args: tuple[str, ...] = ()) -> tuple[dict, dict[str, np.ndarray]]:
+    """The sweep's report (distributions, yield with its interval, failures, the worst sample and the
+    engine) and the per-sample values and metrics it was made from. ``profile``: the tuning's step;
+    ``base_args``: the command line's own ``--config``/``--set``, put in front of the worst sample's
+    ``--set`` values in its reproduction."""
     import time
     t0 = time.perf_counter()
     sweep = Sweep(config, profile, tuple(tolerances), seed)
@@ -185,6 +274,7 @@ def monte_carlo(config: EwbdConfig, profile: Profile, tolerances: list[Tolerance
     tun = config.tuning
     return {
         "samples": samples, "seed": seed, "rate_hz": config.loop.rate_hz, "step_force_n": tun.step_force_n,
+        "engine": engine_of(config),
         "tolerances": [{"key": t.key, "spec": t.spec, "distribution": t.describe(),
                         "truncated_share": t.truncated_share} for t in tolerances],
         "metrics": {m: {**distribution(s[m]), "limit": None if tgt is None else getattr(tun, tgt)}
@@ -192,22 +282,25 @@ def monte_carlo(config: EwbdConfig, profile: Profile, tolerances: list[Tolerance
         "yield": {"passed": k, "share": k / samples, "confidence": CONFIDENCE,
                   "interval": list(yield_interval(k, samples))},
         "failures": failures(config, s),
-        "worst": _worst(config, profile, tolerances, s, worst, float(excess[worst])),
+        "worst": _worst(profile, tolerances, s, worst, float(excess[worst]), base_args),
         "elapsed_s": time.perf_counter() - t0,
     }, s
 
 
-def _worst(config: EwbdConfig, profile: Profile, tolerances: list[Tolerance], s: dict, i: int,
-           excess: float) -> dict:
-    """Sample i as ``--set`` arguments (the exact floats) and the ``ewbd run --fast`` that reproduces it."""
+def _worst(profile: Profile, tolerances: list[Tolerance], s: dict, i: int, excess: float,
+           base_args: tuple[str, ...] = ()) -> dict:
+    """Sample i as ``--set`` arguments (the exact floats) and the ``ewbd run --fast`` that reproduces
+    it (after the sweep's own ``base_args``)."""
+    import shlex
     sets = [f"{t.key}={float(s[f'value:{t.key}'][i])!r}" for t in tolerances]
-    args = ["ewbd", "run", "--fast", "--profile", profile.name, "--duration", f"{profile.duration_s:g}"]
+    args = ["ewbd", "run", "--fast", "--profile", profile.name, "--duration", f"{profile.duration_s:g}",
+            *base_args]
     for a in sets:
         args += ["--set", a]
     return {"index": int(s["index"][i]), "reason": s["reason"][i] or None,
             "excess": excess if math.isfinite(excess) else None,
             "metrics": {m: (None if not math.isfinite(s[m][i]) else float(s[m][i])) for m in METRICS},
-            "set": sets, "reproduce": " ".join(args)}
+            "set": sets, "reproduce": shlex.join(args)}
 
 
 def _cell(x: float | None, scale: float) -> str:
@@ -224,6 +317,9 @@ def format_monte_carlo(rep: dict) -> str:
     y = rep["yield"]
     lines = [f"Monte Carlo: {rep['samples']} samples (seed {rep['seed']}) of the {rep['step_force_n']:g} N step "
              f"at {rep['rate_hz']:g} Hz, configured controller"]
+    e = rep["engine"]
+    lines.append("engine: scalar (plant extensions on: " + ", ".join(e["extensions_on"]) + "; one sample at a time)"
+                 if e["kind"] == "scalar" else "engine: batched (the linear model: no plant extension on)")
     lines += [f"  {t['key']:<34} {t['distribution']}" for t in rep["tolerances"]]
     lines.append(f"{'metric':<20} {'p5':>9} {'p50':>9} {'p95':>9} {'max':>9} {'limit':>9}")
     for m, d in rep["metrics"].items():
@@ -236,7 +332,8 @@ def format_monte_carlo(rep: dict) -> str:
     if rep["failures"]:
         lines.append("missed: " + ", ".join(f"{k} {v}" for k, v in rep["failures"].items()))
     w = rep["worst"]
-    why = w["reason"] or (f"{w['excess'] * 100:+.1f} % against its tightest limit" if w["excess"] is not None else "")
+    why = w["reason"] or (f"{w['excess'] * 100:+.1f} % against its tightest limit" if w["excess"] is not None
+                          else "a time target never reached: not risen or not settled")
     lines.append(f"worst sample #{w['index']} ({why}): " + " ".join(f"--set {a}" for a in w["set"]))
     lines.append(f"reproduce: {w['reproduce']}")
     lines.append(f"{rep['elapsed_s']:.1f} s")

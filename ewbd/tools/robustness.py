@@ -29,12 +29,23 @@ Method choices:
   bisection on the spectral radius at each change of verdict (a loop may lose stability
   towards low friction as well as towards high); the wedge self-locks at mu = tan(alpha), where the
   linear model (and the 0 V safe state) stop holding, so the scan stops there.
+
+The plant's extensions (sim_backend/friction.py: the screw's efficiency by direction, a pad
+friction that moves with temperature, water and disc speed; ``rig.disc_speed_radps``) are set
+like any key (``--set``, ``--config``) and hold for every scenario. Only the step metrics come
+from the simulation (``ewbd.engine.simulate``, which models them; with them on, the row also
+says what the plant did during the step: its mu range, the pad's temperature, the screw's mode
+switches, and a ``plant_self_locked`` fault that ended the run). Margins, poles and the mu scan
+are analyses of the linear model at the row's mu and the driving efficiency, which leaves the
+extensions out; the report says so, and with the screw's efficiency by direction it adds the
+same analyses of the back-driven linearization (eta_b in place of eta_f), the other frozen mode.
 """
 from __future__ import annotations
 
 import json
 import math
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
@@ -87,10 +98,12 @@ def controller_response(coeffs: dict[str, float], z: np.ndarray) -> np.ndarray:
 class SampledPlant:
     """The ZOH plant at one (geometry, mu, period) with its frequency response on a fixed grid."""
 
-    def __init__(self, params: PlantParams, dt_s: float, mu: float | None = None):
+    def __init__(self, params: PlantParams, dt_s: float, mu: float | None = None, eta: float | None = None):
+        """``eta``: the divisor of the motor row's screw terms (``continuous_model``), default the
+        driving efficiency; 1/eta_b for the back-driven screw."""
         self.mu = params.mu if mu is None else mu
         self.dt_s = dt_s
-        m = continuous_model(params, mu=self.mu)
+        m = continuous_model(params, mu=self.mu, eta=eta)
         self.ad, self.bd = zoh(m, dt_s)
         self.c = m.C
         self.w_radps = self._grid()
@@ -184,18 +197,18 @@ def spectral_radius(plant: SampledPlant, coeffs: dict[str, float]) -> float:
 
 
 def stability_boundaries(params: PlantParams, controller: ControllerParams, dt_s: float, points: int = 60,
-                         tol: float = 1e-4) -> dict:
+                         tol: float = 1e-4, eta: float | None = None) -> dict:
     """Where the closed loop is unstable (spectral radius >= 1) for mu in [0.01, tan(alpha)).
 
     A scan on ``points`` values, each change of verdict refined by bisection to ``tol``. Returns
     the unstable intervals, and the nearest boundary above and below the configured mu
-    (None: stable all the way to self-locking / down to 0.01)."""
+    (None: stable all the way to self-locking / down to 0.01). ``eta``: as ``SampledPlant``'s."""
     coeffs = PID(controller, dt_s).coefficients()
     t = math.tan(math.radians(params.alpha_deg))
     mus = [float(m) for m in np.linspace(0.01, t * (1 - 1e-6), points)]
 
     def unstable(mu: float) -> bool:
-        return spectral_radius(SampledPlant(params, dt_s, mu), coeffs) >= 1.0
+        return spectral_radius(SampledPlant(params, dt_s, mu, eta), coeffs) >= 1.0
 
     verdict = [unstable(mu) for mu in mus]
     edges = []  # (mu at the boundary, unstable above it)
@@ -250,7 +263,7 @@ def pole_summary(poles: np.ndarray, dt_s: float, plant_poles: np.ndarray | None 
 # ewbd robustness
 
 
-def scenario_config(config: EwbdConfig, geometry: str, mu: float, extra: dict[str, float] | None = None) -> EwbdConfig:
+def scenario_config(config: EwbdConfig, geometry: str, mu: float, extra: dict[str, Any] | None = None) -> EwbdConfig:
     """The config at one (geometry, mu) and more ``section.key`` values, validated through the one
     schema (self-locking refused there)."""
     from ewbd.config import build_config
@@ -260,7 +273,9 @@ def scenario_config(config: EwbdConfig, geometry: str, mu: float, extra: dict[st
     data["plant"]["mu_table"] = None
     for key, value in (extra or {}).items():
         section, name = key.split(".", 1)
-        data[section][name] = float(value)
+        # a float as a Python float (a sweep's values are numpy's); an integer, a switch, a table or null
+        # (the extensions' keys) as given: the schema checks each
+        data[section][name] = float(value) if isinstance(value, float) else value
     return build_config(data, f"mu {mu:g} ({geometry})")
 
 
@@ -270,19 +285,52 @@ def tuning_step(tuning: TuningParams) -> Profile:
     return step(tuning.step_force_n, STEP_DEFAULT_T_S, tuning.hold_s)
 
 
+def _linear(plant: SampledPlant, coeffs: dict[str, float]) -> tuple[dict, dict]:
+    return plant.margins(coeffs).as_dict(), pole_summary(plant.closed_loop_poles(coeffs), plant.dt_s,
+                                                         np.linalg.eigvals(plant.ad))
+
+
 def analyze(config: EwbdConfig, profile: Profile) -> dict:
-    """Step metrics (the engine), closed-loop poles and margins of the configured controller at ``config``'s plant."""
+    """Step metrics (the simulation, with the plant's extensions), closed-loop poles and margins (the
+    linear model, without them) of the configured controller at ``config``'s plant."""
     from ewbd.engine import simulate
     from ewbd.metrics import metrics_of_result
     dt = config.dt_s
+    p = config.plant
     result = simulate(config, profile)
     apply = [s for s in metrics_of_result(result) if s.direction == "apply"]
     m = apply[0].as_dict() if apply else {}
     m["time_at_limit_s"] = float(np.count_nonzero(result.saturated) * dt)
-    plant = SampledPlant(config.plant, dt)
+    m["fault"] = result.fault
     coeffs = PID(config.controller, dt).coefficients()
-    return {"geometry": config.plant.geometry, "mu": config.plant.mu, "step": m,
-            "margins": plant.margins(coeffs).as_dict(), "poles": pole_summary(plant.closed_loop_poles(coeffs), dt, np.linalg.eigvals(plant.ad))}
+    margins, poles = _linear(SampledPlant(p, dt), coeffs)
+    row = {"geometry": p.geometry, "mu": p.mu, "step": m, "margins": margins, "poles": poles,
+           "linear_model": {"mu": p.mu, "eta": p.screw_efficiency, "screw": "driving"}}
+    if p.extensions_on:
+        row["simulated_plant"] = simulated_plant(result)
+    if p.screw_efficiency_by_direction:
+        eta_b = p.back_driven_efficiency
+        margins_b, poles_b = _linear(SampledPlant(p, dt, eta=1.0 / eta_b), coeffs)
+        row["back_driven"] = {"linear_model": {"mu": p.mu, "eta_b": eta_b, "screw": "back-driven"},
+                              "margins": margins_b, "poles": poles_b}
+    return row
+
+
+def simulated_plant(result) -> dict:
+    """What the plant's extensions did during a simulated step: its mu, the pad's temperature, the
+    screw's mode switches, and the fault that ended the run early (None: it ran to the end)."""
+    mode = result.screw_back_driven
+    return {"mu_min": float(np.min(result.plant_mu)), "mu_max": float(np.max(result.plant_mu)),
+            "pad_temp_max_c": float(np.max(result.pad_temp_c)),
+            "screw_mode_switches": int(np.count_nonzero(mode[1:] != mode[:-1])),
+            "back_driven_share": float(np.mean(mode)) if len(mode) else 0.0,
+            "fault": result.fault, "ended_s": float(result.t_s[-1]) if len(result.t_s) else 0.0}
+
+
+#: what each part of the report comes from (the JSON's "analyses", the text's legend)
+ANALYSES = {"step": "the simulation (ewbd.engine.simulate): rise, OS, settle, sse, V pk, lim, I pk",
+            "linear": "the linear sampled loop (the 5-state model at the row's mu, eta = plant.screw_efficiency "
+                      "driving): GM, PM, DM, wc, max|z|, ζ loop, the poles and the mu scan"}
 
 
 def robustness(config: EwbdConfig, mus: list[float], geometries: list[str]) -> dict:
@@ -293,12 +341,22 @@ def robustness(config: EwbdConfig, mus: list[float], geometries: list[str]) -> d
     profile = tuning_step(tun)
     rows = [analyze(scenario_config(config, g, mu), profile) for g in geometries for mu in mus]
     limits = []
+    p = config.plant
     for g in geometries:
         base = scenario_config(config, g, min(mus)).plant
-        base = base.model_copy(update={"mu": config.plant.mu})  # boundaries relative to the configured mu
-        limits.append({"geometry": g, "configured_mu": config.plant.mu,
-                       **stability_boundaries(base, config.controller, config.dt_s)})
-    return {"rate_hz": config.loop.rate_hz, "step_force_n": tun.step_force_n, "rows": rows, "limits": limits}
+        base = base.model_copy(update={"mu": p.mu})  # boundaries relative to the configured mu
+        lim = {"geometry": g, "configured_mu": p.mu, **stability_boundaries(base, config.controller, config.dt_s)}
+        if p.screw_efficiency_by_direction:
+            lim["back_driven"] = stability_boundaries(base, config.controller, config.dt_s,
+                                                      eta=1.0 / p.back_driven_efficiency)
+        limits.append(lim)
+    rep = {"rate_hz": config.loop.rate_hz, "step_force_n": tun.step_force_n, "rows": rows, "limits": limits,
+           "analyses": dict(ANALYSES)}
+    if p.extensions_on:
+        rep["plant_extensions"] = {"on": p.extensions_on, "rig": config.rig.model_dump()}
+        rep["analyses"]["linear"] += " (the plant extensions are not in it)"
+        rep["analyses"]["step"] += " (the plant extensions modelled)"
+    return rep
 
 
 def _fmt(x, spec: str, scale: float = 1.0) -> str:
@@ -308,28 +366,60 @@ def _fmt(x, spec: str, scale: float = 1.0) -> str:
 def format_robustness(rep: dict) -> str:
     head = (f"{'geometry':<9} {'mu':>5} {'rise ms':>8} {'OS %':>6} {'settle ms':>9} {'sse N':>7} {'V pk':>6} "
             f"{'lim ms':>6} {'I pk A':>6} {'GM dB':>6} {'PM deg':>6} {'DM ms':>6} {'wc r/s':>6} {'max|z|':>10} {'ζ loop':>6}")
-    lines = [f"configured controller, {rep['step_force_n']:g} N step, {rep['rate_hz']:g} Hz", head]
+    lines = [f"configured controller, {rep['step_force_n']:g} N step, {rep['rate_hz']:g} Hz"]
+    ext = rep.get("plant_extensions")
+    if ext:
+        rig = ", ".join(f"rig.{k} {v}" for k, v in ext["rig"].items())
+        lines.append(f"plant extensions on: {', '.join(ext['on'])} ({rig})")
+    lines += [f"  from {rep['analyses']['step']}", f"  from {rep['analyses']['linear']}", head]
     for r in rep["rows"]:
-        s, mg, p = r["step"], r["margins"], r["poles"]
-        lines.append(f"{r['geometry']:<9} {r['mu']:>5.3f} {_fmt(s.get('rise_time_s'), '8.1f', 1e3)} "
-                     f"{s.get('overshoot_pct', 0):6.2f} {_fmt(s.get('settling_time_s'), '9.1f', 1e3)} "
-                     f"{s.get('steady_state_error_n', 0):7.2f} {s.get('peak_voltage_v', 0):6.2f} "
-                     f"{s['time_at_limit_s'] * 1e3:6.0f} {s.get('peak_current_a', 0):6.2f} "
-                     f"{_fmt(mg['gain_margin_db'], '6.2f')} {_fmt(mg['phase_margin_deg'], '6.1f')} "
-                     f"{_fmt(mg['delay_margin_s'], '6.1f', 1e3)} {_fmt(mg['gain_crossover_radps'], '6.2f')} "
-                     f"{p['spectral_radius']:10.8f} {_fmt(p['min_damping_ratio_loop'], '6.3f')}")
+        lines.append(f"{r['geometry']:<9} {r['mu']:>5.3f} {_step_cells(r['step'])} "
+                     f"{_linear_cells(r['margins'], r['poles'])}")
     lines.append("ζ loop: least damping ratio of the poles the loop moves (the screw mode, untouched, is left out)")
+    if ext:
+        lines.append("the plant during the step (the simulation):")
+        for r in rep["rows"]:
+            sp = r["simulated_plant"]
+            end = (f"; FAULT {sp['fault']}: the run ended at {sp['ended_s']:.3f} s (its metrics are of what ran)"
+                   if sp["fault"] else "")
+            lines.append(f"  {r['geometry']:<9} mu {r['mu']:.3f}: plant mu {sp['mu_min']:.4f} .. {sp['mu_max']:.4f}, "
+                         f"pad up to {sp['pad_temp_max_c']:.1f} C, screw back-driven {sp['back_driven_share'] * 100:.0f} % "
+                         f"of the time, {sp['screw_mode_switches']} mode switches{end}")
+    if any("back_driven" in r for r in rep["rows"]):
+        eta_b = rep["rows"][0]["back_driven"]["linear_model"]["eta_b"]
+        lines.append(f"the linear model frozen back-driven (eta_b = {eta_b:.3f} in place of eta_f; the switching "
+                     "between the modes is in no linear analysis):")
+        lines.append(f"  {'geometry':<9} {'mu':>5} " + head.split("I pk A ", 1)[1])
+        for r in rep["rows"]:
+            b = r["back_driven"]
+            lines.append(f"  {r['geometry']:<9} {r['mu']:>5.3f} {_linear_cells(b['margins'], b['poles'])}")
     lines.append("closed-loop poles, s = ln(z)/T in rad/s, slowest first:")
     for r in rep["rows"]:
         ps = ", ".join(f"{re:.3g}{im:+.3g}j" for re, im in r["poles"]["poles_s_radps"])
         lines.append(f"  {r['geometry']:<9} mu {r['mu']:.3f}: {ps}")
     for lim in rep["limits"]:
-        iv = lim["unstable_intervals"]
-        where = ("the loop is stable for every mu in [0.01, tan(alpha))" if not iv else
-                 "the loop is unstable for mu in " + ", ".join(f"[{lo:.4f}, {hi:.4f})" for lo, hi in iv))
         lines.append(f"{lim['geometry']}: the wedge self-locks at mu = tan(alpha) = {lim['mu_self_locking']:.4f}; "
-                     f"{where}")
+                     f"{_where_unstable(lim)}" + (f"; frozen back-driven, {_where_unstable(lim['back_driven'])}"
+                                                  if "back_driven" in lim else ""))
     return "\n".join(lines)
+
+
+def _where_unstable(lim: dict) -> str:
+    iv = lim["unstable_intervals"]
+    return ("the loop is stable for every mu in [0.01, tan(alpha))" if not iv else
+            "the loop is unstable for mu in " + ", ".join(f"[{lo:.4f}, {hi:.4f})" for lo, hi in iv))
+
+
+def _step_cells(s: dict) -> str:
+    return (f"{_fmt(s.get('rise_time_s'), '8.1f', 1e3)} {s.get('overshoot_pct', 0):6.2f} "
+            f"{_fmt(s.get('settling_time_s'), '9.1f', 1e3)} {s.get('steady_state_error_n', 0):7.2f} "
+            f"{s.get('peak_voltage_v', 0):6.2f} {s['time_at_limit_s'] * 1e3:6.0f} {s.get('peak_current_a', 0):6.2f}")
+
+
+def _linear_cells(mg: dict, p: dict) -> str:
+    return (f"{_fmt(mg['gain_margin_db'], '6.2f')} {_fmt(mg['phase_margin_deg'], '6.1f')} "
+            f"{_fmt(mg['delay_margin_s'], '6.1f', 1e3)} {_fmt(mg['gain_crossover_radps'], '6.2f')} "
+            f"{p['spectral_radius']:10.8f} {_fmt(p['min_damping_ratio_loop'], '6.3f')}")
 
 
 def plot_robustness(config: EwbdConfig, rep: dict, path: str) -> None:
@@ -375,14 +465,17 @@ def add_parser(subparsers) -> None:
     p.add_argument("--mu", type=float, nargs="*", metavar="X", help="friction values (default: tuning.robustness_mu)")
     p.add_argument("--geometry", nargs="+", choices=("optimized", "normal"), help="default: both")
     mc = p.add_argument_group("Monte Carlo over production tolerances (README: Monte Carlo robustness)")
-    mc.add_argument("--monte-carlo", type=int, metavar="N", help="N samples of the tolerances on the batched engine")
+    mc.add_argument("--monte-carlo", type=int, metavar="N",
+                    help="N samples of the tolerances (on the batched engine; one at a time on the scalar engine "
+                         "when a plant extension is on)")
     mc.add_argument("--tolerance", action="append", default=[], metavar="KEY=SPEC",
                     help="e.g. plant.motor_resistance_ohm=±10%%, plant.mu=uniform:0.35,0.45, "
                          "plant.caliper_stiffness_n_per_m=normal:3%% (repeat)")
     mc.add_argument("--seed", type=int, default=1, help="sample i is drawn from the stream (seed, i) (default 1)")
     mc.add_argument("--workers", type=int, metavar="W", help="processes (default: tuning.workers, else one per CPU)")
     mc.add_argument("--dask", metavar="WHERE", help="'local' (a LocalCluster of --workers) or tcp://HOST:PORT")
-    mc.add_argument("--chunk", type=int, metavar="S", help="samples per task (default 1000)")
+    mc.add_argument("--chunk", type=int, metavar="S",
+                    help="samples per task (default 1000; 25 on the scalar engine)")
     add_output_arguments(p, json=None, plot=None)
     p.set_defaults(func=cmd_robustness)
 
@@ -395,14 +488,16 @@ def cmd_monte_carlo(args, config: EwbdConfig) -> int:
     from ewbd.tools import montecarlo
     from ewbd.tools.tolerances import sweep_tolerances
     n = args.monte_carlo
-    tolerances = sweep_tolerances("--monte-carlo", n, args.tolerance, config, args.mu is not None or bool(args.geometry))
+    tolerances = sweep_tolerances("--monte-carlo", n, args.tolerance, config, args.mu is not None or bool(args.geometry),
+                                  scalar_engine=True)
     if args.chunk is not None and args.chunk < 1:
         raise ConfigError(f"--chunk {args.chunk}: needs at least 1 sample")
     workers = args.workers or config.tuning.workers or os.cpu_count() or 1
+    base = ([] if args.config is None else ["--config", args.config]) + sum((["--set", a] for a in args.overrides), [])
     rep, samples = montecarlo.monte_carlo(config, tuning_step(config.tuning), tolerances, n, args.seed,
                                           workers=workers, dask=args.dask,
                                           progress=sys.stderr.isatty() and not args.json,
-                                          chunk_samples=args.chunk or montecarlo.CHUNK_SAMPLES)
+                                          chunk_samples=args.chunk, base_args=tuple(base))
     if args.plot:
         montecarlo.plot_monte_carlo(rep, samples, args.plot)
     print(json.dumps(rep, indent=2) if args.json else montecarlo.format_monte_carlo(rep))

@@ -5,7 +5,7 @@ draw per tolerance in the order given, mapped through the distribution's inverse
 sample is the same whatever the chunking, the worker or the number of samples around it.
 
 Distributions (``--tolerance KEY=SPEC``, KEY a float key of ``plant:`` or ``sensors:`` as the
-config schema names it):
+config schema names it, or ``rig.disc_speed_radps`` when it is a constant):
 
 - ``±P%`` (or ``+-P%``): uniform within P % of the configured value;
 - ``uniform:LOW,HIGH``: uniform on [LOW, HIGH];
@@ -13,8 +13,12 @@ config schema names it):
   a normal truncated at the schema's bounds for the key (mu > 0, efficiency <= 1, ...); the
   share of the normal cut off is reported.
 
-A uniform range must lie inside the schema's bounds. ``plant.mu_table`` (a function of time),
-the geometry, the air-gap switch and the integer keys are not tolerances.
+A uniform range must lie inside the schema's bounds. ``plant.mu_table`` and ``plant.wet_table``
+(functions of time), the geometry, the switches and the integer keys are not tolerances; nor is
+a key configured null (off: ``plant.mu_fade_temp_c``, ``plant.mu_low_speed_radps``), nor a key of
+a plant extension that is off (``EXTENSION_NEEDS``: it would change nothing). The batched engine
+is the linear model: a sweep that runs on it alone (``scalar_engine=False``) refuses the
+extensions' keys and a config with an extension on.
 """
 from __future__ import annotations
 
@@ -27,8 +31,24 @@ import numpy as np
 from ewbd.config import EwbdConfig
 from ewbd.errors import ConfigError
 
-SECTIONS = ("plant", "sensors")
+SECTIONS = ("plant", "sensors", "rig")
 NOT_SAMPLED = {"plant.mu_table": "a function of time", "plant.brake_factor_warn_above": "a warning threshold, not a part"}
+#: bounds a schema checks in a validator rather than on the field (a constant or a table)
+VALIDATOR_BOUNDS = {"rig.disc_speed_radps": [("ge", 0.0)]}
+_THERMAL = ("plant.pad_thermal_enabled", lambda p: p.pad_thermal_enabled)
+_BY_DIRECTION = ("plant.screw_efficiency_by_direction", lambda p: p.screw_efficiency_by_direction)
+#: the float keys that act only through a plant extension: (what turns it on, whether it is on)
+EXTENSION_NEEDS = {
+    "plant.screw_mean_diameter_m": _BY_DIRECTION, "plant.screw_mode_switch_speed_radps": _BY_DIRECTION,
+    **{f"plant.{k}": _THERMAL for k in ("pad_heat_capacity_j_per_k", "pad_thermal_resistance_k_per_w",
+                                        "pad_heat_share", "pad_effective_radius_m", "ambient_temp_c",
+                                        "mu_ref_temp_c", "mu_temp_coeff_per_k", "mu_fade_temp_c")},
+    "plant.mu_fade_coeff_per_k": ("plant.pad_thermal_enabled and plant.mu_fade_temp_c",
+                                  lambda p: p.pad_thermal_enabled and p.mu_fade_temp_c is not None),
+    "plant.mu_low_speed_radps": ("plant.mu_low_speed_radps", lambda p: p.mu_low_speed_radps is not None),
+    "rig.disc_speed_radps": ("plant.pad_thermal_enabled or plant.mu_low_speed_radps",
+                             lambda p: p.pad_thermal_enabled or p.mu_low_speed_radps is not None),
+}
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _PERCENT = re.compile(rf"(?:±|\+-|\+/-)({_NUMBER})%")
 
@@ -118,9 +138,11 @@ def parse_tolerance(arg: str, config: EwbdConfig) -> Tolerance:
 
 
 def sweep_tolerances(flag: str, samples: int, specs: list[str], config: EwbdConfig,
-                     fixed_scenarios: bool) -> list[Tolerance]:
+                     fixed_scenarios: bool, *, scalar_engine: bool = False) -> list[Tolerance]:
     """The checked tolerances of a sweep's command line (``flag``: ``--monte-carlo`` or
-    ``--robust-monte-carlo``), before anything runs; ``fixed_scenarios``: --mu/--geometry were given too."""
+    ``--robust-monte-carlo``), before anything runs; ``fixed_scenarios``: --mu/--geometry were given too;
+    ``scalar_engine``: the sweep runs a sample on the scalar engine when a plant extension is on
+    (else the extensions and their keys are refused: the batched engine is the linear model)."""
     if samples < 1:
         raise ConfigError(f"{flag} {samples}: needs at least 1 sample")
     if fixed_scenarios:
@@ -130,6 +152,16 @@ def sweep_tolerances(flag: str, samples: int, specs: list[str], config: EwbdConf
         raise ConfigError(f"{flag}: give at least one --tolerance KEY=SPEC")
     if config.plant.mu_table is not None:
         raise ConfigError(f"{flag}: plant.mu_table is set; the sweep samples plant.mu (unset the table)")
+    on = config.plant.extensions_on
+    if on and not scalar_engine:
+        raise ConfigError(f"{flag}: plant.{on[0]} is on, and this sweep runs on the batched engine, the linear "
+                          "model (it has no plant extensions): turn it off, or sweep with `ewbd robustness "
+                          "--monte-carlo`")
+    if not scalar_engine:
+        ext = [k for k in (a.partition("=")[0].strip() for a in specs) if k in EXTENSION_NEEDS]
+        if ext:
+            raise ConfigError(f"{flag}: --tolerance {ext[0]} is a plant extension's key, and this sweep runs on "
+                              "the batched engine, the linear model: sweep it with `ewbd robustness --monte-carlo`")
     tolerances = [parse_tolerance(a, config) for a in specs]
     keys = [t.key for t in tolerances]
     twice = sorted(k for k in keys if keys.count(k) > 1)
@@ -151,22 +183,28 @@ def _numbers(arg: str, body: str, count: int | None) -> list[float]:
 
 
 def _field(key: str):
-    from sim_backend.params import PlantParams, SensorParams
+    from typing import get_args
+
+    from sim_backend.params import PlantParams, RigParams, SensorParams
     section, _, name = key.partition(".")
-    models = {"plant": PlantParams, "sensors": SensorParams}
+    models = {"plant": PlantParams, "sensors": SensorParams, "rig": RigParams}
     if section not in models or name not in models[section].model_fields:
-        raise ConfigError(f"--tolerance {key}: unknown key (a float key of {' or '.join(SECTIONS)}, "
+        raise ConfigError(f"--tolerance {key}: unknown key (a float key of {', '.join(SECTIONS)}, "
                           "as in the config schema)")
     if key in NOT_SAMPLED:
         raise ConfigError(f"--tolerance {key}: not sampled ({NOT_SAMPLED[key]})")
     f = models[section].model_fields[name]
-    if f.annotation is not float:
-        raise ConfigError(f"--tolerance {key}: not a float key (geometry, switches and integers are not tolerances)")
+    # float, or a float that may also be null (off) or a table (rig.disc_speed_radps): the configured
+    # value decides (_key_bounds)
+    if f.annotation is not float and float not in get_args(f.annotation):
+        raise ConfigError(f"--tolerance {key}: not a float key (geometry, switches, tables and integers are "
+                          "not tolerances)")
     return f
 
 
 def _limits(key: str) -> list[tuple[str, float]]:
-    return [(op, getattr(c, op)) for c in _field(key).metadata for op in ("gt", "ge", "lt", "le") if hasattr(c, op)]
+    return [(op, getattr(c, op)) for c in _field(key).metadata for op in ("gt", "ge", "lt", "le")
+            if hasattr(c, op)] + VALIDATOR_BOUNDS.get(key, [])
 
 
 def _open_bounds(key: str) -> set[float]:
@@ -183,13 +221,23 @@ def _key_bounds(key: str, config: EwbdConfig) -> tuple[float, float, float]:
     """(configured value, lower bound, upper bound) of a tolerance key."""
     _field(key)
     section, _, name = key.partition(".")
+    nominal = getattr(getattr(config, section), name)
+    if nominal is None:
+        raise ConfigError(f"--tolerance {key}: configured null (off); set a value with --set {key}=... first")
+    if isinstance(nominal, list):
+        raise ConfigError(f"--tolerance {key}: configured as a table over time; a tolerance needs a constant")
+    if key in EXTENSION_NEEDS:
+        switch, is_on = EXTENSION_NEEDS[key]
+        if not is_on(config.plant):
+            raise ConfigError(f"--tolerance {key}: its plant extension is off ({switch}): it would change "
+                              "nothing; turn it on with --set")
     lo, hi = -math.inf, math.inf
     for op, v in _limits(key):
         if op in ("gt", "ge"):
             lo = max(lo, v)
         else:
             hi = min(hi, v)
-    return float(getattr(getattr(config, section), name)), lo, hi
+    return float(nominal), lo, hi
 
 
 def draw(tolerances: list[Tolerance], seed: int, start: int, stop: int) -> dict[str, np.ndarray]:
