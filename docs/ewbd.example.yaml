@@ -14,6 +14,9 @@ loop:
     mlockall: true
     gc: freeze
 
+rig:                             # config only on the rig (ewbd does not drive the dynamometer): recorded
+  disc_speed_radps: 0.0          #   in each log's config; the model plant (backend sim) heats its pad with it
+
 logging:
   directory: /var/log/ewbd       # LogsDirectory=ewbd: the only writable place besides /var/lib/ewbd and /run/ewbd
   batch_ticks: 100
