@@ -8,13 +8,20 @@
   rise <= 0.2 s, command within +-12 V), switches sets as mu rises, and switches without a
   bump (the command's tick-to-tick change at a switch no larger than the loop's own under
   either set);
-* an estimate near tan(alpha) latches the self_locking fault.
+* an estimate near tan(alpha) latches the self_locking fault;
+* with the screw efficiency by direction (plant.screw_efficiency_by_direction): the back-driven
+  relation is the driving one times eta_f eta_b at every mu (python-control's DC gains of
+  ``continuous_model(..., eta=1/eta_b)``, to 1e-9); the screw's mode as the encoder shows it; a
+  hold reached by releasing, back-driven, estimated within 0.002 by its mode's relation where the
+  driving relation alone reads 0.07 too high; and the self-locking check on the driving relation's
+  reading (an upper bound), which trips in a back-driven hold at mu 0.45 and says both readings.
 Every run is a real `ewbd run --fast` subprocess (the daemon's loop on a simulated clock).
 """
 from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -24,7 +31,7 @@ import numpy as np
 import pytest
 
 from ewbd.config import load_config
-from ewbd.loop.scheduling import current_per_force
+from ewbd.loop.scheduling import MODE_WINDOW_S, FrictionEstimator, ScrewModeObserver, current_per_force
 from ewbd.mcaplog.reader import read_log
 from sim_backend.model import continuous_model
 
@@ -125,3 +132,94 @@ def test_bad_schedules_are_refused(tmp_path):
         assert p.returncode == 2, (body, p.stderr)
         [line] = p.stderr.strip().splitlines()
         assert fragment in line, (body, line)
+
+
+BY_DIRECTION = ["--set", "plant.screw_efficiency_by_direction=true", "--set", "scheduling.enabled=true"]
+
+
+def test_the_back_driven_relation_is_the_driving_one_scaled():
+    config, _ = load_config(overrides=["plant.screw_efficiency_by_direction=true"])
+    p = config.plant
+    eta_b = p.back_driven_efficiency
+    mus = np.array([0.30, 0.35, 0.40, 0.43, 0.45])
+    back = current_per_force(p, mus, eta=1.0 / eta_b)
+    for mu, r in zip(mus, back):
+        m = continuous_model(p, float(mu), eta=1.0 / eta_b)
+        force = control.ss(m.A, m.B, np.atleast_2d(m.C), 0.0)
+        current = control.ss(m.A, m.B, np.eye(5)[4:5], 0.0)
+        assert r == pytest.approx(float(control.dcgain(current)) / float(control.dcgain(force)), rel=1e-9)
+    # at standstill eta enters the motor row alone: one factor at every mu
+    assert back / current_per_force(p, mus) == pytest.approx(p.screw_efficiency * eta_b, rel=1e-9)
+
+
+class _Sample:
+    __slots__ = ("time_s", "current_a", "force_n", "encoder_angle_rad")
+
+
+def test_the_screw_mode_follows_the_encoder():
+    obs = ScrewModeObserver(switch_speed_radps=1.0)
+    dt, angle, t = 1e-3, 10.0, 0.0
+    window = round(MODE_WINDOW_S / dt)
+
+    def move(speed_radps, ticks):
+        nonlocal angle, t
+        out = None
+        for _ in range(ticks):
+            angle += speed_radps * dt
+            t += dt
+            out = obs.update(angle, t)
+        return out
+    assert move(0.0, 20) is False  # from rest: driving
+    assert move(-10.0, window + 2) is True  # releasing: back-driven
+    assert move(0.3, 50) is True  # a creep under half the switch speed changes nothing
+    assert move(1.0, window + 2) is None  # at the switch speed: either mode, unknown
+    assert move(0.0, 50) is None  # still unknown at rest ...
+    assert move(3.0, window + 2) is False  # ... until a clear motion: applying drives it
+
+
+def _replay(log, config) -> FrictionEstimator:
+    """The loop's estimator over the logged samples, up to the end of the log."""
+    sc = config.scheduling
+    est = FrictionEstimator(config.plant, config.dt_s, sc.estimator_time_constant_s, sc.estimator_min_force_n,
+                            sc.estimator_max_motor_speed_radps)
+    tel, ctl = log["/ewb/telemetry"], log["/ewb/control"]
+    t = (ctl.log_time - ctl.log_time[0]) / 1e9
+    s = _Sample()
+    for k in range(len(ctl) - 1):  # the exit's safe-state record ran no tick
+        s.time_s, s.current_a, s.force_n = float(t[k]), float(tel["current_a"][k]), float(tel["force_n"][k])
+        s.encoder_angle_rad = float(tel["encoder_angle_rad"][k])
+        est.update(s, float(ctl["setpoint_n"][k]))
+    return est
+
+
+def test_a_hold_reached_by_releasing_inverts_the_back_driven_relation(tmp_path):
+    mu = 0.35
+    prof = tmp_path / "down.json"
+    # up to 5000 N, to full force, back to 5000 N (docs/heating/gen_mu_estimate.py's profile, its first three holds)
+    prof.write_text(json.dumps({"points": [[0, 0], [0.1, 0], [0.1, 5000], [3.1, 5000], [3.1, FULL_N], [5.6, FULL_N],
+                                           [5.6, 5000], [8.6, 5000]]}))
+    p, log = _run(["--profile", str(prof), "--set", f"plant.mu={mu}"] + BY_DIRECTION, tmp_path)
+    assert p.returncode == 0, p.stderr
+    data = read_log(log)
+    assert data["/ewb/plant"]["screw_back_driven"][-2]  # the hold is back-driven
+    est = data["/ewb/control"]["mu_estimate"][-2]
+    assert abs(est - mu) <= 0.002, est  # by the back-driven relation
+    config, _ = load_config(overrides=[f"plant.mu={mu}", "plant.screw_efficiency_by_direction=true"])
+    replayed = _replay(data, config)
+    assert replayed.back_driven and replayed.eta == pytest.approx(config.plant.back_driven_efficiency)
+    assert replayed.mu == pytest.approx(est, abs=1e-5)  # the replay is the loop's estimator
+    assert replayed.mu_driving - mu > 0.07  # the driving relation alone: 0.078 too high
+
+
+def test_the_self_locking_check_reads_the_driving_relation_an_upper_bound(tmp_path):
+    # mu 0.45, held at 5000 N after the overshoot's retreat: back-driven; the driving relation reads
+    # 0.4543 there, inside the 0.002 margin, while the back-driven one reads 0.45: the check trips, conservatively
+    p, log = _run(["--profile", "step:5000", "--duration", "3", "--set", "plant.mu=0.45"] + BY_DIRECTION, tmp_path)
+    assert p.returncode == 1, p.stderr
+    cause = json.loads(p.stdout)["loop"]["fault_cause"]
+    assert "upper bound" in cause and "eta 0.63" in cause, cause
+    driving = float(re.search(r"estimate mu (0\.\d+)", cause).group(1))
+    by_mode = float(re.search(r"last read (0\.\d+)", cause).group(1))
+    limit = math.tan(math.radians(24.5)) - 0.002
+    assert driving >= limit - 5e-5, cause  # (printed to 4 places)
+    assert abs(by_mode - 0.45) <= 0.003 and by_mode < limit, cause  # still settling at the trip: 0.4481

@@ -459,8 +459,8 @@ class LoopRunner:
             j, params = switch
             self.retune_bumpless(params)
             # the values exactly (repr), as `ewbctl gains` logs them: `ewbd replay` applies them
-            self.event(now_s, INFO, "gains", f"scheduled set {j} (mu {sch.scheduler.mus[j]:g}) at mu estimate "
-                                             f"{sch.mu_estimate:.4f}: "
+            self.event(now_s, INFO, "gains", f"scheduled set {j} (mu {sch.scheduler.mus[j]:g}) at "
+                                             f"{sch.estimate_text}: "
                        + ", ".join(f"controller.{k} = {v!r}" for k, v in params.model_dump().items()))
         return None
 

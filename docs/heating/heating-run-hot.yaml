@@ -1,0 +1,41 @@
+# The heating run's hotter variant (issue 23; README: The heating run): docs/heating/heating-run.yaml
+# with k_T = 0.0025 /K (tests/test_heating_run.py checks nothing else differs). Its pad would carry mu to
+# tan(alpha) = 0.4557 in the 10th application (at 119.4 s, with the guard removed: --set
+# scheduling.self_lock_margin_mu=1e-9); the self-locking guard trips first, at 93.7 s (25.7 s ahead,
+# the plant's mu 0.4331), and the 0 V release outruns the heating (mu peaks at 0.4451):
+#   ewbd run --fast --config docs/heating/heating-run-hot.yaml --profile docs/heating/heating-profile.yaml --log x.mcap
+plant:
+  pad_thermal_enabled: true
+  pad_heat_capacity_j_per_k: 500.0     # C
+  pad_thermal_resistance_k_per_w: 2.0  # R, pad to ambient
+  pad_heat_share: 0.05                 # s_pad
+  pad_effective_radius_m: 0.11         # r_eff
+  ambient_temp_c: 25.0
+  mu_ref_temp_c: 25.0
+  mu_temp_coeff_per_k: 0.0025          # k_T: the hotter pad (heating-run.yaml: 0.0018)
+  mu_fade_temp_c: null                 # no fade
+rig:
+  disc_speed_radps: 50.0               # constant (the dynamometer holds the speed)
+scheduling:
+  enabled: true
+  # docs/tuning/schedule-mu-0.35-0.45.yaml's sets, the first one re-tuned over mu 0.35 and 0.39:
+  # `ewbd tune --mu 0.35 0.39 --set tuning.local_method=nelder_mead --set tuning.local_evaluations=150`.
+  # The shipped mu 0.35 set settles in more than 1.0 s beyond mu 0.375 (1083 ms at 0.38), below its switch to
+  # the 0.40 set (at an estimate of 0.38: the midpoint plus the hysteresis), and the heating run's 5th
+  # application (mu 0.380) misses by 160 ms with it; this one holds overshoot <= 8 % and settling <= 1.0 s to
+  # mu 0.415.
+  sets:
+    - mu: 0.35
+      controller: {kp: 0.0006533, ki: 0.001461, kd: 5.491e-05, tf: 0.008444, setpoint_weight: 0.8387, derivative_on: error, anti_windup: clamping}
+    - mu: 0.4
+      controller: {kp: 0.001233, ki: 0.0007493, kd: 0.0001162, tf: 0.001, setpoint_weight: 0.9577, derivative_on: error, anti_windup: none}
+    - mu: 0.425
+      controller: {kp: 0.0005573, ki: 0.0008272, kd: 4.547e-05, tf: 0.004338, setpoint_weight: 0.8249, derivative_on: error, anti_windup: clamping}
+    - mu: 0.45
+      controller: {kp: 0.0005033, ki: 0.0004488, kd: 4.527e-05, tf: 0.01097, setpoint_weight: 0.8944, derivative_on: error, anti_windup: clamping}
+  # the guard trips early enough for the 0 V safe state to release the wedge before the disc, still
+  # turning, heats the pad to tan(alpha): at 0 V the wedge backs out at a speed proportional to
+  # tan(alpha) - mu (from full force, half the force in 3.6 s at a gap of 0.01, in 1.5 s at 0.025) while
+  # the pad heats on. On the hot pad a margin of 0.01 or 0.02 trips the guard and the plant self-locks
+  # 2.4 s or 16 s later; 0.025 holds (README: The heating run). The default is 0.002.
+  self_lock_margin_mu: 0.025
