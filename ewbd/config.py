@@ -155,6 +155,11 @@ class SafetyParams(BaseModel):
     max_consecutive_overruns: int = Field(ge=1)
     experiment_force_margin_n: float = Field(gt=0, description="an open-loop experiment's force beyond its plan "
                                                                "(0 N off the disc) by more than this stops it")
+    self_lock_release_force_n: float = Field(gt=0, description="a self_locking fault releases actively (the "
+                                                               "controller on 0 N) until the measured force is "
+                                                               "below this [N] ...")
+    self_lock_release_s: float = Field(ge=0, description="... or for at most this long [s], whichever first, then "
+                                                         "the safe state; 0: the safe state at once")
 
 
 SETTABLE_KEYS = ("controller.kp", "controller.ki", "controller.kd", "controller.tf",

@@ -12,6 +12,17 @@ config is loaded (``SelfLockingError``), so the daemon never arms one.
 Every threshold is in seconds or counts (never in periods), from the ``safety`` and
 ``can`` sections of the config.
 
+One fault releases actively before the safe state: ``self_locking``, the gain scheduler's
+estimate of mu within its margin of tan(alpha) (ewbd/loop/scheduling.py). The sensors are
+healthy then, but near self-locking the wedge backs out at 0 V at a speed proportional to
+tan(alpha) - mu (seconds from full force) while a turning disc heats the pad on; the controller
+takes the force down in about 0.2 s. So the loop latches the fault and keeps the controller
+running on 0 N (``releases_actively``) until the measured force is below
+``safety.self_lock_release_force_n`` or ``safety.self_lock_release_s`` has passed, whichever
+first (``release_over``); then the safe state. Every detection keeps running meanwhile, and any
+of them, an E-stop, a disarm or a reset cuts the release short into the safe state at once.
+``self_lock_release_s: 0`` is the safe state at once.
+
 An open-loop experiment (ewbd/experiments.py) is also held to its plan (``experiment``): given
 its ``PlannedEnvelope``, the run faults as soon as the force exceeds the planned force by
 ``safety.experiment_force_margin_n`` or the motor angle, from where the armed run started,
@@ -96,6 +107,7 @@ class Safety:
         # the thresholds ``check`` compares every tick, as plain floats (the config is frozen)
         self._limits = (s.max_force_n, s.max_current_a, s.min_travel_rad, s.max_travel_rad, s.max_motor_speed_radps)
         self._plausibility = (s.plausibility_band_n, s.plausibility_band_fraction, s.plausibility_time_s)
+        self._release_force_n, self._release_s = s.self_lock_release_force_n, s.self_lock_release_s
         # the experiment guard: the run's experiment, if any; while armed, (|force| N, angle lo, hi rad)
         self.experiment = experiment
         self._plan: tuple[float, float, float] | None = None
@@ -241,6 +253,22 @@ class Safety:
         self.consecutive_overruns += 1
         if self.consecutive_overruns >= self.params.max_consecutive_overruns:
             return "overruns", f"{self.consecutive_overruns} consecutive loop overruns"
+        return None
+
+    # ---------------------------------------------------------------- the active release
+    def releases_actively(self, kind: str) -> bool:
+        """Whether a fault of ``kind`` detected now is released under control before the safe state:
+        ``self_locking`` while armed, with a release time above 0 (module docstring)."""
+        return kind == "self_locking" and self.state is LoopState.ARMED and self._release_s > 0.0
+
+    def release_over(self, force_n: float, elapsed_s: float) -> str | None:
+        """None while the active release goes on; else how it ended (for the event): the measured
+        force below its threshold, or the release time over, whichever came first."""
+        if force_n < self._release_force_n:
+            return f"released: force {force_n:.0f} N after {elapsed_s:.3f} s; safe state"
+        if elapsed_s >= self._release_s:
+            return (f"release time limit: force {force_n:.0f} N after {elapsed_s:.3f} s (safety.self_lock_release_s "
+                    f"{self._release_s:g} s); safe state")
         return None
 
     # ---------------------------------------------------------------- transitions

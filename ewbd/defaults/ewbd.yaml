@@ -111,6 +111,9 @@ safety:                          # each detection leads to the safe state: 0 V, 
   plausibility_time_s: 0.02      # residual beyond the band this long: seized wedge, broken load cell
   max_consecutive_overruns: 50   # ticks in a row that each overran (a single long stall is one overrun)
   experiment_force_margin_n: 300.0  # an ident-* experiment's force beyond its plan (0 N off the disc) by this stops it
+  self_lock_release_force_n: 200.0  # a self_locking fault (the mu estimate near tan alpha) releases actively first:
+  self_lock_release_s: 1.0       #   the controller on 0 N until the force is below this [N] or this long [s] passed,
+                                 #   whichever first, then 0 V, output disabled (0 s: at once; README: Safety)
 
 service:                         # `ewbd serve` (systemd/ewbd.service), driven with `ewbctl`
   backend: sim                   # the rig: socketcan (can.channel can0)

@@ -5,6 +5,12 @@ bounded queue) and the live status (a size-1 queue read by another thread) never
 it wait, except in --fast where the logger may, so that nothing is dropped. Each phase of
 the tick is one method (docs/architecture.md, "The tick"); the tick record is built by name
 (``TICK_SOURCES``).
+
+A ``self_locking`` fault (ewbd/safety.py: the active release) latches like any other, but the
+controller keeps running on 0 N, the output enabled, until ``Safety.release_over`` says the
+release is over; every detection keeps running meanwhile, and any of them, an E-stop, a disarm,
+a reset or the run's end cuts it short: the safe state at once. A tick with no release running
+pays nothing for it while armed, and one attribute test otherwise.
 """
 from __future__ import annotations
 
@@ -217,6 +223,7 @@ class LoopRunner:
         self._enc_a = 0.0
         self._enc_w = NAN
         self.overruns = 0    # read by status reporters
+        self._release_t0: float | None = None  # while a self_locking fault releases actively: its start
         self.start_s = 0.0
         self.wall0_s = time.perf_counter()
 
@@ -310,25 +317,72 @@ class LoopRunner:
         self.safety.arm()
         self.event(t_s, INFO, "state", "armed")
 
+    @property
+    def releasing(self) -> bool:
+        """Whether a self_locking fault is releasing actively now (the controller drives, on 0 N)."""
+        return self._release_t0 is not None
+
     def disarm(self, t_s: float, why: str) -> None:
-        """Safe state, the profile cancelled, setpoint 0 N."""
+        """Safe state, the profile cancelled, setpoint 0 N (an active release cut short; still latched)."""
         self.source.cancel()
+        if self._release_t0 is not None:
+            self._end_release(t_s, "cut short by a disarm")
         if self.safety.state is LoopState.ARMED:
             self._safe_state()
             self.safety.disarm()
             self.event(t_s, INFO, "state", f"disarmed: {why}")
 
     def reset_fault(self, t_s: float) -> bool:
+        if self._release_t0 is not None:
+            self._end_release(t_s, "cut short by a reset")
         if self.safety.reset():
             self.event(t_s, INFO, "state", "disarmed: fault reset")
             return True
         return False
 
     def _fault(self, t_s: float, kind: str, cause: str) -> None:
-        self._safe_state()
+        """Latch the fault: the safe state, or for ``self_locking`` the active release first (module
+        docstring); a fault during a release cuts it short."""
+        releasing = self._release_t0 is not None
+        start = not releasing and self.safety.releases_actively(kind)
+        if not start:
+            self._safe_state()
         self.source.cancel()
         self.safety.latch(kind, cause)
         self.event(t_s, ERROR, "fault", f"{kind}: {cause}")
+        if releasing:
+            self._end_release(t_s, f"cut short by {kind}", safe_state=False)  # commanded above
+        elif start:
+            self._release_t0 = t_s
+            p = self.safety.params
+            self.event(t_s, WARNING, "release", f"releasing actively: the controller on 0 N until the force is "
+                                                f"below {p.self_lock_release_force_n:g} N, at most "
+                                                f"{p.self_lock_release_s:g} s; then the safe state")
+
+    def _end_release(self, t_s: float, how: str, safe_state: bool = True) -> None:
+        """The active release's end: the safe state (unless the caller commanded it), its event. ``how``
+        is ``Safety.release_over``'s text, or "cut short by ..." (the force and time appended)."""
+        t0, self._release_t0 = self._release_t0, None
+        if safe_state:
+            self._safe_state()
+        if how.startswith("cut short"):
+            s = self.cycle.sample
+            force = f"force {s.force_n:.0f} N" if s is not None else "no telemetry"
+            how = f"release {how}: {force} after {t_s - t0:.3f} s; safe state"
+        self.event(t_s, WARNING, "release", how)  # WARNING: in `ewbd run`'s summary, beside the fault
+
+    def _release_tick(self, s, health, now_s: float) -> bool:
+        """4, while a self_locking fault releases actively: every detection (a fault cuts the release
+        short), then whether it is over. True while it goes on (the controller drives, on 0 N)."""
+        fault = self.safety.check(s, health, now_s)
+        if fault is not None:
+            self._fault(now_s, *fault)
+            return False
+        how = self.safety.release_over(s.force_n, now_s - self._release_t0)  # check: s is not None
+        if how is not None:
+            self._end_release(now_s, how)
+            return False
+        return True
 
     def estop(self, t_s: float, why: str = "E-stop requested by an operator") -> None:
         """PC_EStop on the bus, the safe state, latched until a reset."""
@@ -433,9 +487,13 @@ class LoopRunner:
             fault = safety.check(s, health, now_s)
             if fault is None and self.scheduling is not None and s is not None:
                 fault = self._schedule(s, now_s)
-            if fault is not None:
-                self._fault(now_s, *fault)
-        elif self._auto_arm_pending and safety.state is _DISARMED:
+            if fault is None:
+                return True
+            self._fault(now_s, *fault)
+            return self._release_t0 is not None  # self_locking: the controller runs on, on 0 N
+        if self._release_t0 is not None:
+            return self._release_tick(s, health, now_s)
+        if self._auto_arm_pending and safety.state is _DISARMED:
             why = self._arm_blocker(now_s)
             if why is None:
                 self._arm_now(now_s)
@@ -467,7 +525,7 @@ class LoopRunner:
     def retune_bumpless(self, params) -> None:
         """New controller parameters between two ticks, bumplessly (``PID.retune_bumpless``: a
         new kp with a setpoint weight < 1 would otherwise step the P term, a new kd the D term)."""
-        if self.safety.state is LoopState.ARMED:
+        if self.safety.state is LoopState.ARMED or self._release_t0 is not None:
             self.pid.retune_bumpless(params, self.cycle.setpoint_n)
         else:
             self.pid.retune(params)  # at rest: reset every tick anyway
@@ -545,13 +603,17 @@ class LoopRunner:
             raise _EndOfRun
 
     def _writer_fault(self) -> None:
-        """A failed log writer is a fault (latched once)."""
+        """A failed log writer is a fault (latched once; it cuts an active release short)."""
+        if self._release_t0 is not None:
+            self._end_release(self.clock.now(), "cut short by a failed log writer")
         if self.safety.state is not LoopState.FAULT:
             self._fault(self.clock.now(), "log_writer", f"log writer failed: {self.sink.writer_error}")
 
     def _finish(self) -> LoopReport:
         """The exit: the safe state, the exit's disarm, its record; the run's report."""
         safety, rep = self.safety, self.report
+        if self._release_t0 is not None:  # the run ended during an active release
+            self._end_release(self.clock.now(), "cut short by the run's end")
         self._safe_state()
         if self.sink.writer_error is not None:
             self._writer_fault()

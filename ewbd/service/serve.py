@@ -188,7 +188,8 @@ class Service:
         # setpoint to 0 N before the tick's hold phase writes it, so a loop not armed reports 0 N
         state = r.safety.state
         setpoint_n = r.cycle.setpoint_n if state is LoopState.ARMED else 0.0
-        return {"ok": True, "state": state.value, "fault": r.safety.fault_cause, "tick": r.tick_count,
+        return {"ok": True, "state": state.value, "fault": r.safety.fault_cause, "releasing": r.releasing,
+                "tick": r.tick_count,
                 "rate_hz": self.config.loop.rate_hz, "overruns": r.overruns, "setpoint_n": setpoint_n,
                 "force_n": None if s is None else s.force_n, "source": self.source.describe(),
                 "backend": self.backend, "log_file": str(self.sink.path) if self.sink.path else None,
@@ -198,8 +199,9 @@ class Service:
 
     @staticmethod
     def _controller_status(r) -> dict:
-        """The controller's output and integral (what a bumpless change must keep), 0 while disarmed."""
-        armed = r.safety.state is LoopState.ARMED
+        """The controller's output and integral (what a bumpless change must keep), 0 while disarmed
+        (a self_locking fault's active release drives the controller: reported as it is)."""
+        armed = r.safety.state is LoopState.ARMED or r.releasing
         return {"voltage_cmd_v": r.pid.voltage_cmd_v if armed else 0.0, "i_term_v": r.pid.i_term_v if armed else 0.0}
 
     def handle(self, req: dict) -> "dict | Future":
