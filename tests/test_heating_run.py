@@ -79,5 +79,5 @@ def test_the_hot_variant_trips_the_guard_before_the_plant_self_locks(runs):
     assert g["unguarded_faults"] == ["plant_self_locked"], g  # the pad would have self-locked
     assert runs["hot"].finite() and runs["hot, no guard"].finite()
     assert g["lead_s"] > 0.0 and g["mu_gap"] > 0.0, g
-    assert g["max_mu_after_trip"] < gen.TAN_ALPHA, g  # the 0 V release outran the heating
+    assert g["max_mu_after_trip"] < gen.TAN_ALPHA, g  # the release outran the heating
     assert math.isclose(runs["hot"].summary["loop"]["simulated_s"], 125.001, abs_tol=1e-6)  # to the end, released

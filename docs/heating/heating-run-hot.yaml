@@ -2,7 +2,7 @@
 # with k_T = 0.0025 /K (tests/test_heating_run.py checks nothing else differs). Its pad would carry mu to
 # tan(alpha) = 0.4557 in the 10th application (at 119.4 s, with the guard removed: --set
 # scheduling.self_lock_margin_mu=1e-9); the self-locking guard trips first, at 93.7 s (25.7 s ahead,
-# the plant's mu 0.4331), and the 0 V release outruns the heating (mu peaks at 0.4451):
+# the plant's mu 0.4331), and the active release outruns the heating (mu peaks at 0.4337):
 #   ewbd run --fast --config docs/heating/heating-run-hot.yaml --profile docs/heating/heating-profile.yaml --log x.mcap
 plant:
   pad_thermal_enabled: true
@@ -33,9 +33,10 @@ scheduling:
       controller: {kp: 0.0005573, ki: 0.0008272, kd: 4.547e-05, tf: 0.004338, setpoint_weight: 0.8249, derivative_on: error, anti_windup: clamping}
     - mu: 0.45
       controller: {kp: 0.0005033, ki: 0.0004488, kd: 4.527e-05, tf: 0.01097, setpoint_weight: 0.8944, derivative_on: error, anti_windup: clamping}
-  # the guard trips early enough for the 0 V safe state to release the wedge before the disc, still
-  # turning, heats the pad to tan(alpha): at 0 V the wedge backs out at a speed proportional to
-  # tan(alpha) - mu (from full force, half the force in 3.6 s at a gap of 0.01, in 1.5 s at 0.025) while
-  # the pad heats on. On the hot pad a margin of 0.01 or 0.02 trips the guard and the plant self-locks
-  # 2.4 s or 16 s later; 0.025 holds (README: The heating run). The default is 0.002.
+  # the guard trips early enough for the release to take the force off before the disc, still turning,
+  # heats the pad to tan(alpha). The fault releases actively (safety.self_lock_release_*: the controller
+  # on 0 N, ~0.28 s from full force); with it 0.01 already protected this hot pad, and 0.025 every pad
+  # tried up to k_T 0.0045. With the 0 V release (self_lock_release_s: 0) the wedge backs out at a speed
+  # proportional to tan(alpha) - mu (half the force in 3.6 s at a gap of 0.01) and only 0.025 held
+  # (README: The heating run). The default is 0.002, which the estimate's lag outruns.
   self_lock_margin_mu: 0.025
