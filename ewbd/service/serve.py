@@ -310,6 +310,9 @@ class Service:
         if refused is not None:
             return refused
         self.source.hold(cmd.value)
+        # in force from this tick on (the update phase would set it the same): a `status` answered
+        # before that phase runs reports the setpoint the reply confirmed, not the one before it
+        runner.cycle.setpoint_n = cmd.value
         runner.event(now_s, INFO, "setpoint", f"setpoint {cmd.value!r} N")
         return {"ok": True, "setpoint_n": cmd.value}
 
@@ -323,6 +326,7 @@ class Service:
 
     def _stop(self, _cmd, runner, now_s) -> dict:
         self.source.cancel()
+        runner.cycle.setpoint_n = 0.0  # as in _setpoint: the status after the reply says 0 N
         runner.event(now_s, INFO, "profile", "stopped: setpoint 0 N")
         return {"ok": True, "setpoint_n": 0.0}
 
