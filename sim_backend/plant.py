@@ -141,13 +141,16 @@ class Plant:
             self.step = self._step_extended  # the linear model's step stays as it was, bit for bit
         self.reset()
 
-    def _discrete(self, mu: float, in_contact: bool) -> _Discrete:
-        key = (mu, in_contact)
+    def _discrete(self, mu: float, in_contact: bool, mode: int = DRIVING) -> _Discrete:
+        """The discretization at an exact mu (plant.mu or mu_table), per screw mode (driving: eta_f,
+        the linear model's own)."""
+        key = (mu, in_contact, mode)
         d = self._cache.get(key)
         if d is None:
             if len(self._cache) > 64:  # a mu table changes mu every step: keep the cache small
                 self._cache.clear()
-            d = self._cache[key] = _Discrete(self.params, self.dt_s, mu, in_contact)
+            d = self._cache[key] = _Discrete(self.params, self.dt_s, mu, in_contact,
+                                             None if mode == DRIVING else self.etas[mode])
         return d
 
     def _discrete_on_grid(self, j: int, in_contact: bool, mode: int) -> _Discrete:
@@ -227,7 +230,7 @@ class Plant:
         else:
             mu = self.mu = piecewise_linear(*self._mu_table, t) if self._mu_varies else self._mu
             x = self.x
-            d = self._discrete_exact(mu, self._free is None or x[0] >= 0.0, self.screw_mode)
+            d = self._discrete(mu, self._free is None or x[0] >= 0.0, self.screw_mode)
         x = self.x = d.advance(x, voltage_v)
         self.steps += 1
         f = self._clamp_force_n = self._force_at(x[0])
@@ -236,18 +239,6 @@ class Plant:
         if self._by_direction:
             self._follow_power(x)
         return f
-
-    def _discrete_exact(self, mu: float, in_contact: bool, mode: int) -> _Discrete:
-        """Without the friction model: mu exact (plant.mu or mu_table), as the linear model's step has it."""
-        if mode == DRIVING:
-            return self._discrete(mu, in_contact)
-        key = (mu, in_contact, mode)
-        d = self._grid_cache.get(key)
-        if d is None:
-            if len(self._grid_cache) >= MU_CACHE_SIZE:
-                del self._grid_cache[next(iter(self._grid_cache))]
-            d = self._grid_cache[key] = _Discrete(self.params, self.dt_s, mu, in_contact, self.etas[mode])
-        return d
 
     def _follow_power(self, x: list[float]) -> None:
         """Step 4: the screw mode for the next step, from the power through the screw now."""
